@@ -1,0 +1,155 @@
+"""Every Zenoh key expression of cellguard, built and parsed in one place."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from protocol.errors import ProtocolError
+
+ROOT = "cellguard"
+# Zenoh chunks must not contain the wildcard or separator characters; keep ids tame.
+_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def check_id(kind: str, value: str) -> str:
+    """Return ``value`` if it is a valid id chunk, else raise ProtocolError naming it."""
+    if not isinstance(value, str) or not _ID.match(value):
+        raise ProtocolError(f"invalid {kind} id {value!r}: expected 1-64 of [A-Za-z0-9_.-]")
+    return value
+
+
+def prefix(cell: str) -> str:
+    return f"{ROOT}/{check_id('cell', cell)}"
+
+
+def everything(cell: str) -> str:
+    """Key expression matching every key of a cell (what the recorder subscribes to)."""
+    return f"{prefix(cell)}/**"
+
+
+def joints(cell: str, robot: str) -> str:
+    return f"{prefix(cell)}/robot/{check_id('robot', robot)}/joints"
+
+
+def distance(cell: str, robot: str, shard: str) -> str:
+    return f"{prefix(cell)}/robot/{check_id('robot', robot)}/distance/{check_id('shard', shard)}"
+
+
+def closest(cell: str, robot: str) -> str:
+    return f"{prefix(cell)}/robot/{check_id('robot', robot)}/closest"
+
+
+def override(cell: str, robot: str) -> str:
+    return f"{prefix(cell)}/robot/{check_id('robot', robot)}/override"
+
+
+def obstacle_pose(cell: str, obstacle: str) -> str:
+    return f"{prefix(cell)}/obstacle/{check_id('obstacle', obstacle)}/pose"
+
+
+def sim_truth(cell: str) -> str:
+    return f"{prefix(cell)}/sim/truth"
+
+
+def alive(cell: str, service: str, instance: str) -> str:
+    return f"{prefix(cell)}/alive/{check_id('service', service)}/{check_id('instance', instance)}"
+
+
+def cell_description(cell: str) -> str:
+    return f"{prefix(cell)}/cell"
+
+
+def all_joints(cell: str) -> str:
+    return f"{prefix(cell)}/robot/*/joints"
+
+
+def all_distances(cell: str, robot: str | None = None) -> str:
+    who = "*" if robot is None else check_id("robot", robot)
+    return f"{prefix(cell)}/robot/{who}/distance/*"
+
+
+def all_closest(cell: str) -> str:
+    return f"{prefix(cell)}/robot/*/closest"
+
+
+def all_overrides(cell: str) -> str:
+    return f"{prefix(cell)}/robot/*/override"
+
+
+def all_obstacle_poses(cell: str) -> str:
+    return f"{prefix(cell)}/obstacle/*/pose"
+
+
+def all_alive(cell: str) -> str:
+    return f"{prefix(cell)}/alive/**"
+
+
+@dataclass(frozen=True)
+class Key:
+    """A parsed key: ``kind`` is one of KINDS, the other fields are set where the kind has them."""
+
+    cell: str
+    kind: str
+    robot: str | None = None
+    shard: str | None = None
+    obstacle: str | None = None
+    service: str | None = None
+    instance: str | None = None
+
+
+KINDS = ("joints", "distance", "closest", "override", "obstacle_pose", "sim_truth", "alive", "cell")
+
+
+def parse(key: str) -> Key:
+    """Parse a concrete key of DESIGN.md; anything else raises ProtocolError naming the key."""
+    if not isinstance(key, str):
+        raise ProtocolError(f"key must be a string, got {type(key).__name__}")
+    parts = key.split("/")
+    try:
+        if len(parts) < 3 or parts[0] != ROOT:
+            raise ValueError("does not start with cellguard/<cell>/")
+        cell = check_id("cell", parts[1])
+        rest = parts[2:]
+        match rest:
+            case ["robot", robot, "joints"]:
+                return Key(cell, "joints", robot=check_id("robot", robot))
+            case ["robot", robot, "distance", shard]:
+                return Key(cell, "distance", robot=check_id("robot", robot), shard=check_id("shard", shard))
+            case ["robot", robot, "closest"]:
+                return Key(cell, "closest", robot=check_id("robot", robot))
+            case ["robot", robot, "override"]:
+                return Key(cell, "override", robot=check_id("robot", robot))
+            case ["obstacle", obstacle, "pose"]:
+                return Key(cell, "obstacle_pose", obstacle=check_id("obstacle", obstacle))
+            case ["sim", "truth"]:
+                return Key(cell, "sim_truth")
+            case ["alive", service, instance]:
+                return Key(cell, "alive", service=check_id("service", service), instance=check_id("instance", instance))
+            case ["cell"]:
+                return Key(cell, "cell")
+        raise ValueError("unknown key layout")
+    except (ValueError, ProtocolError) as exc:
+        raise ProtocolError(f"unrecognised key {key!r}: {exc}") from None
+
+
+def build(k: Key) -> str:
+    """Inverse of parse."""
+    match k.kind:
+        case "joints":
+            return joints(k.cell, k.robot)
+        case "distance":
+            return distance(k.cell, k.robot, k.shard)
+        case "closest":
+            return closest(k.cell, k.robot)
+        case "override":
+            return override(k.cell, k.robot)
+        case "obstacle_pose":
+            return obstacle_pose(k.cell, k.obstacle)
+        case "sim_truth":
+            return sim_truth(k.cell)
+        case "alive":
+            return alive(k.cell, k.service, k.instance)
+        case "cell":
+            return cell_description(k.cell)
+    raise ProtocolError(f"unknown key kind {k.kind!r}")

@@ -1,0 +1,208 @@
+"""Typed, versioned cellguard messages and their one JSON codec."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any
+
+import msgspec
+
+from protocol.errors import ProtocolError
+
+# SCHEMA_VERSION history:
+#   1 - first contract (JointState, ObstaclePose, DistanceReport, Closest, Override, SimTruth).
+SCHEMA_VERSION = 1
+
+# The same name is used as the Zenoh encoding and the MCAP message encoding.
+ENCODING = "json"
+
+Vec3 = Annotated[tuple[float, float, float], msgspec.Meta(description="x, y, z in the cell frame, SI units")]
+Quat = Annotated[tuple[float, float, float, float], msgspec.Meta(description="unit quaternion x, y, z, w")]
+Ns = Annotated[int, msgspec.Meta(ge=0, description="integer nanoseconds")]
+Fraction = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+Distance = Annotated[float, msgspec.Meta(ge=0.0, description="metres; 0 means contact")]
+
+STATES = ("RUN", "HOLD", "STOPPING", "DONE", "IDLE", "FAULT", "UNKNOWN")
+REASONS = ("clear", "warning", "hold", "receding", "incomplete", "stale", "deadline", "command")
+
+
+class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    schema_version: int = SCHEMA_VERSION
+    cell: str
+
+
+class JointState(Message, frozen=True, kw_only=True):
+    """One robot's joints at one gateway cycle."""
+
+    robot: str
+    cycle: Ns
+    stamp_ns: Ns  # controller time of the sample
+    received_ns: Ns  # gateway clock when the reply arrived
+    positions: tuple[float, ...]  # rad (or m for prismatic joints)
+    velocities: tuple[float, ...]  # rad/s
+    override: Fraction  # applied by the controller
+    state: str
+
+
+class ObstaclePose(Message, frozen=True, kw_only=True):
+    """Pose of a dynamic obstacle in the cell frame."""
+
+    obstacle: str
+    stamp_ns: Ns
+    position: Vec3
+    orientation: Quat = (0.0, 0.0, 0.0, 1.0)
+    velocity: Vec3 | None = None  # m/s, linear
+
+
+class LinkDistance(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    distance: Distance
+    other: str
+
+
+class DistanceReport(Message, frozen=True, kw_only=True):
+    """A worker's minimum distance for its shard of a robot's links at one cycle."""
+
+    robot: str
+    shard: str
+    cycle: Ns
+    stamp_ns: Ns  # stamp of the joint states it used
+    distance: Distance
+    link: str
+    other: str  # "obstacle:<id>" or "<robot>:<link>"
+    point: Vec3
+    other_point: Vec3
+    links: dict[str, LinkDistance]
+    compute_ns: Ns
+    skipped: Annotated[int, msgspec.Meta(ge=0)] = 0  # cycles dropped since the previous report
+    unknown: tuple[str, ...] = ()  # obstacles with no recent pose: the report is not safe
+
+
+class Closest(Message, frozen=True, kw_only=True):
+    """The closest link of a robot at one cycle, with witness-point kinematics."""
+
+    robot: str
+    cycle: Ns
+    stamp_ns: Ns
+    distance: Distance
+    link: str
+    other: str
+    point: Vec3
+    other_point: Vec3
+    point_velocity: Vec3
+    other_velocity: Vec3
+    approach_speed: float  # m/s along the separation direction, positive when approaching
+    link_speed: Annotated[float, msgspec.Meta(ge=0.0)]
+    link_accel: float
+    link_jerk: float
+    complete: bool
+    missing: tuple[str, ...] = ()
+
+
+class Override(Message, frozen=True, kw_only=True):
+    """The decided speed override of a robot."""
+
+    robot: str
+    cycle: Ns
+    stamp_ns: Ns
+    value: Fraction
+    hold: bool
+    policy: str  # "constant" | "adaptive"
+    law: str
+    distance: Distance
+    d_min: Distance
+    d_max: Distance
+    approaching: bool
+    reason: str
+
+
+class SimTruth(Message, frozen=True, kw_only=True):
+    """Ground-truth joints of every robot at the simulator's own tick."""
+
+    tick: Ns
+    stamp_ns: Ns
+    robots: dict[str, tuple[float, ...]]
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.__name__: cls for cls in (JointState, ObstaclePose, DistanceReport, Closest, Override, SimTruth)
+}
+
+# Key kind (protocol.keys.Key.kind) -> message type carried on it.
+TYPE_OF_KIND: dict[str, type[Message]] = {
+    "joints": JointState,
+    "obstacle_pose": ObstaclePose,
+    "distance": DistanceReport,
+    "closest": Closest,
+    "override": Override,
+    "sim_truth": SimTruth,
+}
+
+_encoder = msgspec.json.Encoder()
+_decoders = {cls: msgspec.json.Decoder(cls) for cls in MESSAGE_TYPES.values()}
+_version_probe = msgspec.json.Decoder(dict[str, Any])
+
+
+def _finite(value: Any, path: str) -> None:
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ProtocolError(f"{path} is {value!r}: numbers must be finite")
+    elif isinstance(value, (tuple, list)):
+        for i, v in enumerate(value):
+            _finite(v, f"{path}[{i}]")
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _finite(v, f"{path}.{k}")
+    elif isinstance(value, msgspec.Struct):
+        for name in value.__struct_fields__:
+            _finite(getattr(value, name), f"{path}.{name}")
+
+
+def encode(msg: Message) -> bytes:
+    """Encode a message to its wire form; NaN/inf anywhere is a ProtocolError."""
+    if not isinstance(msg, Message):
+        raise ProtocolError(f"cannot encode {type(msg).__name__}: not a cellguard message")
+    _finite(msg, type(msg).__name__)
+    return _encoder.encode(msg)
+
+
+def decode(payload: bytes | bytearray | memoryview | str, cls: type[Message]) -> Message:
+    """Decode and validate a payload as ``cls``; any problem raises one ProtocolError."""
+    decoder = _decoders.get(cls)
+    if decoder is None:
+        raise ProtocolError(f"{cls!r} is not a cellguard message type")
+    if isinstance(payload, str):
+        payload = payload.encode("utf-8", "replace")
+    try:
+        msg = decoder.decode(payload)
+    except msgspec.ValidationError as exc:
+        version = _probe_version(payload)
+        if version is not None and version != SCHEMA_VERSION:
+            raise ProtocolError(f"{cls.__name__}: unknown schema_version {version} (this build speaks {SCHEMA_VERSION})") from None
+        raise ProtocolError(f"{cls.__name__}: {exc}") from None
+    except msgspec.DecodeError as exc:
+        raise ProtocolError(f"{cls.__name__}: payload is not valid JSON ({exc})") from None
+    if msg.schema_version != SCHEMA_VERSION:
+        raise ProtocolError(f"{cls.__name__}: unknown schema_version {msg.schema_version} (this build speaks {SCHEMA_VERSION})")
+    # msgspec rejects NaN/Infinity tokens but accepts huge literals like 1e999 as inf.
+    _finite(msg, cls.__name__)
+    return msg
+
+
+def _probe_version(payload: bytes) -> int | None:
+    try:
+        v = _version_probe.decode(payload).get("schema_version")
+    except (msgspec.DecodeError, msgspec.ValidationError, AttributeError):
+        return None
+    return v if isinstance(v, int) else None
+
+
+def json_schema(cls: type[Message]) -> dict[str, Any]:
+    """JSON Schema (draft 2020-12) of a message type, for MCAP channels."""
+    schema = msgspec.json.schema(cls)
+    schema.setdefault("$schema", "https://json-schema.org/draft/2020-12/schema")
+    schema.setdefault("title", cls.__name__)
+    return schema
+
+
+def to_builtins(msg: Message) -> dict[str, Any]:
+    return msgspec.to_builtins(msg)

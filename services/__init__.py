@@ -1,0 +1,1 @@
+"""cellguard services: one package per process, plus the shared code in services.common."""

@@ -1,0 +1,241 @@
+"""Robot geometry: URDF loading, per-link meshes in link frames (tool on its flange), forward kinematics, point velocities."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import trimesh
+import yourdfpy
+
+from services.common import meshes as meshlib
+from services.common.cell import PACKAGE_PREFIX, JointSpec, RobotSpec, resolve_package
+
+TOOL_LINK = "tool"
+
+
+def _filename_handler(fname: str) -> str:
+    if fname.startswith(PACKAGE_PREFIX):
+        return resolve_package(fname)
+    return fname
+
+
+@lru_cache(maxsize=32)
+def _load_urdf(path: str) -> yourdfpy.URDF:
+    return yourdfpy.URDF.load(
+        path,
+        filename_handler=_filename_handler,
+        load_meshes=False,
+        load_collision_meshes=False,
+        build_scene_graph=False,
+        build_collision_scene_graph=False,
+    )
+
+
+def urdf_summary(path: str):
+    """(actuated joints with limits, {"collision": links, "visual": links, "all": links}) of a URDF."""
+    u = _load_urdf(path)
+    joints = []
+    for name in u.actuated_joint_names:
+        j = u.joint_map[name]
+        if j.type == "continuous" or j.limit is None or j.limit.lower is None:
+            lo, hi = -4 * math.pi, 4 * math.pi
+        else:
+            lo, hi = float(j.limit.lower), float(j.limit.upper)
+        vel = float(j.limit.velocity) if j.limit is not None and j.limit.velocity else 1.0
+        joints.append(JointSpec(name, lo, hi, vel))
+    order = _link_order(u)
+    coll = [ln for ln in order if u.link_map[ln].collisions]
+    vis = [ln for ln in order if u.link_map[ln].visuals]
+    return joints, {"collision": coll, "visual": vis, "all": order}
+
+
+def _link_order(u: yourdfpy.URDF) -> list[str]:
+    """Links root first, children in joint order (a stable kinematic order)."""
+    children: dict[str, list[str]] = {}
+    for j in u.robot.joints:
+        children.setdefault(j.parent, []).append(j.child)
+    child_links = {j.child for j in u.robot.joints}
+    roots = [ln.name for ln in u.robot.links if ln.name not in child_links]
+    if len(roots) != 1:
+        raise ValueError(f"URDF must have exactly one root link, found {roots}")
+    out, stack = [], [roots[0]]
+    while stack:
+        ln = stack.pop(0)
+        out.append(ln)
+        stack[0:0] = children.get(ln, [])
+    return out
+
+
+@dataclass
+class _Joint:
+    name: str
+    parent: str
+    child: str
+    origin: np.ndarray
+    kind: str  # fixed | revolute | prismatic
+    axis: np.ndarray
+    index: int  # into q, or -1
+    multiplier: float = 1.0
+    offset: float = 0.0
+
+
+def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    x, y, z = axis
+    c, s = math.cos(angle), math.sin(angle)
+    C = 1.0 - c
+    return np.array(
+        [
+            [c + x * x * C, x * y * C - z * s, x * z * C + y * s, 0.0],
+            [y * x * C + z * s, c + y * y * C, y * z * C - x * s, 0.0],
+            [z * x * C - y * s, z * y * C + x * s, c + z * z * C, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+
+
+def _element_mesh(geom, filename_handler) -> trimesh.Trimesh | None:
+    if geom.mesh is not None:
+        path = filename_handler(geom.mesh.filename)
+        m = trimesh.load(path, force="mesh")
+        if geom.mesh.scale is not None:
+            m.apply_scale(np.asarray(geom.mesh.scale, dtype=float))
+        return m
+    if geom.box is not None:
+        return meshlib.box(geom.box.size)
+    if geom.cylinder is not None:
+        return meshlib.cylinder(geom.cylinder.radius, geom.cylinder.length)
+    if geom.sphere is not None:
+        return meshlib.sphere(geom.sphere.radius)
+    return None
+
+
+class RobotModel:
+    """One robot of a cell: joints, link meshes in link frames and forward kinematics in the cell frame."""
+
+    def __init__(self, spec: RobotSpec):
+        self.spec = spec
+        self.id = spec.id
+        u = _load_urdf(spec.urdf)
+        self.joint_names = spec.joint_names
+        index = {n: i for i, n in enumerate(self.joint_names)}
+        self._chain: list[_Joint] = []
+        by_child = {}
+        for ln in _link_order(u)[1:]:
+            for j in u.robot.joints:
+                if j.child == ln:
+                    by_child[ln] = j
+        for ln, j in by_child.items():
+            kind = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic"}.get(j.type, "fixed")
+            origin = np.array(j.origin, dtype=float) if j.origin is not None else np.eye(4)
+            axis = np.array(j.axis if j.axis is not None else (1.0, 0.0, 0.0), dtype=float)
+            axis /= np.linalg.norm(axis)
+            idx, mult, off = -1, 1.0, 0.0
+            if kind != "fixed":
+                if j.mimic is not None:
+                    idx = index[j.mimic.joint]
+                    mult = float(j.mimic.multiplier if j.mimic.multiplier is not None else 1.0)
+                    off = float(j.mimic.offset if j.mimic.offset is not None else 0.0)
+                else:
+                    idx = index[j.name]
+            self._chain.append(_Joint(j.name, j.parent, j.child, origin, kind, axis, idx, mult, off))
+        self.root = _link_order(u)[0]
+        self.links: tuple[str, ...] = spec.all_links
+        self._ancestors = self._joint_ancestors()
+        self._meshes: dict[str, trimesh.Trimesh] | None = None
+
+    def _joint_ancestors(self) -> dict[str, list[int]]:
+        """For each link, the indices in the chain of the moving joints between the root and it."""
+        parent_joint = {j.child: k for k, j in enumerate(self._chain)}
+        out = {}
+        for ln in [self.root] + [j.child for j in self._chain]:
+            ks, cur = [], ln
+            while cur in parent_joint:
+                k = parent_joint[cur]
+                if self._chain[k].kind != "fixed":
+                    ks.append(k)
+                cur = self._chain[k].parent
+            out[ln] = ks[::-1]
+        if self.spec.tool:
+            out[TOOL_LINK] = out[self.spec.tool.link]
+        return out
+
+    def link_meshes(self) -> dict[str, trimesh.Trimesh]:
+        """Each geometry link's elements merged into one mesh in the link frame; the tool in the flange frame."""
+        if self._meshes is None:
+            u = _load_urdf(self.spec.urdf)
+            out = {}
+            for ln in self.spec.links:
+                link = u.link_map[ln]
+                elements = link.collisions if self.spec.geometry == "collision" else link.visuals
+                parts = []
+                for el in elements:
+                    m = _element_mesh(el.geometry, _filename_handler)
+                    if m is None or len(m.faces) == 0:
+                        continue
+                    if el.origin is not None:
+                        m.apply_transform(np.asarray(el.origin, dtype=float))
+                    parts.append(m)
+                if parts:
+                    out[ln] = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
+            if self.spec.tool:
+                tm = trimesh.load(self.spec.tool.mesh, force="mesh")
+                tm.apply_transform(self.spec.tool.pose)
+                out[TOOL_LINK] = tm
+            self._meshes = out
+            self.links = tuple(ln for ln in self.links if ln in out)
+        return self._meshes
+
+    def _check(self, q) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        if q.shape != (len(self.joint_names),):
+            raise ValueError(f"robot {self.id}: expected {len(self.joint_names)} joint values, got {q.size}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError(f"robot {self.id}: joint values must be finite, got {q.tolist()}")
+        return q
+
+    def frames(self, q) -> tuple[dict[str, np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
+        """(link2cell for every link and the tool, per chain joint its (axis, origin) in the cell frame)."""
+        q = self._check(q)
+        T = {self.root: self.spec.base}
+        axes = []
+        for j in self._chain:
+            P = T[j.parent] @ j.origin
+            if j.kind == "fixed":
+                T[j.child] = P
+                axes.append((None, None))
+                continue
+            v = q[j.index] * j.multiplier + j.offset
+            world_axis = P[:3, :3] @ j.axis
+            axes.append((world_axis, P[:3, 3].copy()))
+            if j.kind == "revolute":
+                T[j.child] = P @ _axis_rotation(j.axis, v)
+            else:
+                M = np.eye(4)
+                M[:3, 3] = j.axis * v
+                T[j.child] = P @ M
+        if self.spec.tool:
+            T[TOOL_LINK] = T[self.spec.tool.link] @ self.spec.tool.pose
+        return T, axes
+
+    def fk(self, q) -> dict[str, np.ndarray]:
+        """link2cell 4x4 of every link (and the tool) at joints q."""
+        return self.frames(q)[0]
+
+    def point_velocity(self, q, qd, link: str, point) -> np.ndarray:
+        """Velocity in the cell frame of a point fixed to ``link`` (given in the cell frame) at joints q, qd."""
+        qd = self._check(qd)
+        _, axes = self.frames(q)
+        p = np.asarray(point, dtype=float)
+        v = np.zeros(3)
+        for k in self._ancestors[link]:
+            j = self._chain[k]
+            rate = qd[j.index] * j.multiplier
+            axis, origin = axes[k]
+            if j.kind == "revolute":
+                v += rate * np.cross(axis, p - origin)
+            else:
+                v += rate * axis
+        return v
