@@ -44,6 +44,10 @@ def override(cell: str, robot: str) -> str:
     return f"{prefix(cell)}/robot/{check_id('robot', robot)}/override"
 
 
+def command(cell: str, robot: str) -> str:
+    return f"{prefix(cell)}/robot/{check_id('robot', robot)}/command"
+
+
 def obstacle_pose(cell: str, obstacle: str) -> str:
     return f"{prefix(cell)}/obstacle/{check_id('obstacle', obstacle)}/pose"
 
@@ -77,6 +81,10 @@ def all_overrides(cell: str) -> str:
     return f"{prefix(cell)}/robot/*/override"
 
 
+def all_commands(cell: str) -> str:
+    return f"{prefix(cell)}/robot/*/command"
+
+
 def all_obstacle_poses(cell: str) -> str:
     return f"{prefix(cell)}/obstacle/*/pose"
 
@@ -98,7 +106,7 @@ class Key:
     instance: str | None = None
 
 
-KINDS = ("joints", "distance", "closest", "override", "obstacle_pose", "sim_truth", "alive", "cell")
+KINDS = ("joints", "distance", "closest", "override", "command", "obstacle_pose", "sim_truth", "alive", "cell")
 
 
 def parse(key: str) -> Key:
@@ -120,6 +128,8 @@ def parse(key: str) -> Key:
                 return Key(cell, "closest", robot=check_id("robot", robot))
             case ["robot", robot, "override"]:
                 return Key(cell, "override", robot=check_id("robot", robot))
+            case ["robot", robot, "command"]:
+                return Key(cell, "command", robot=check_id("robot", robot))
             case ["obstacle", obstacle, "pose"]:
                 return Key(cell, "obstacle_pose", obstacle=check_id("obstacle", obstacle))
             case ["sim", "truth"]:
@@ -144,6 +154,8 @@ def build(k: Key) -> str:
             return closest(k.cell, k.robot)
         case "override":
             return override(k.cell, k.robot)
+        case "command":
+            return command(k.cell, k.robot)
         case "obstacle_pose":
             return obstacle_pose(k.cell, k.obstacle)
         case "sim_truth":

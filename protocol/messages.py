@@ -10,7 +10,8 @@ import msgspec
 from protocol.errors import ProtocolError
 
 # SCHEMA_VERSION history:
-#   1 - first contract (JointState, ObstaclePose, DistanceReport, Closest, Override, SimTruth).
+#   1 - first contract (JointState, ObstaclePose, DistanceReport, Closest, Override,
+#       ControllerCommand, SimTruth).
 SCHEMA_VERSION = 1
 
 # The same name is used as the Zenoh encoding and the MCAP message encoding.
@@ -115,6 +116,22 @@ class Override(Message, frozen=True, kw_only=True):
     reason: str
 
 
+class ControllerCommand(Message, frozen=True, kw_only=True):
+    """What the gateway sent to the controller for a robot, why, and how the controller answered."""
+
+    robot: str
+    cycle: Ns  # gateway cycle in which it was sent
+    stamp_ns: Ns  # when it was sent
+    override_cycle: int  # cycle of the Override it carries, -1 when the gateway decided alone
+    value: Fraction  # override sent (0 with hold)
+    hold: bool
+    reason: str  # "override" | "deadline" | "reconnect" | ...
+    acked: bool
+    rtt_ns: Ns  # command sent -> acknowledgement received
+    latency_ns: Ns  # joints of override_cycle received -> command sent (0 when not applicable)
+    rejected: Annotated[int, msgspec.Meta(ge=0)] = 0  # overrides refused so far (out of range, stale, malformed)
+
+
 class SimTruth(Message, frozen=True, kw_only=True):
     """Ground-truth joints of every robot at the simulator's own tick."""
 
@@ -124,7 +141,7 @@ class SimTruth(Message, frozen=True, kw_only=True):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.__name__: cls for cls in (JointState, ObstaclePose, DistanceReport, Closest, Override, SimTruth)
+    cls.__name__: cls for cls in (JointState, ObstaclePose, DistanceReport, Closest, Override, ControllerCommand, SimTruth)
 }
 
 # Key kind (protocol.keys.Key.kind) -> message type carried on it.
@@ -134,6 +151,7 @@ TYPE_OF_KIND: dict[str, type[Message]] = {
     "distance": DistanceReport,
     "closest": Closest,
     "override": Override,
+    "command": ControllerCommand,
     "sim_truth": SimTruth,
 }
 

@@ -78,13 +78,28 @@ class RobotSpec:
 
 
 @dataclass(frozen=True)
+class MotionPoint:
+    pose: np.ndarray  # 4x4 obstacle2cell
+    t: float  # s since the start of the run
+
+
+@dataclass(frozen=True)
+class Motion:
+    """A scripted path of a dynamic obstacle (a clamp, a slide) that the simulator plays."""
+
+    points: tuple[MotionPoint, ...]
+    loop: bool = False
+
+
+@dataclass(frozen=True)
 class ObstacleSpec:
     id: str
     shape: str  # box | cylinder | sphere | mesh
     size: tuple[float, ...]  # box [x,y,z] full extents, cylinder [r, length], sphere [r]; mesh: scale [s]
     mesh: str | None
-    pose: np.ndarray  # 4x4 obstacle2cell
+    pose: np.ndarray  # 4x4 obstacle2cell (a dynamic obstacle's initial pose)
     dynamic: bool
+    motion: Motion | None = None
 
 
 @dataclass(frozen=True)
@@ -436,7 +451,7 @@ def check_joints(doc: _Doc | None, v: Any, path: str, joints: list[JointSpec] | 
 
 
 def _obstacle(doc: _Doc, v: Any, path: str, base_dir: Path) -> ObstacleSpec:
-    d = doc.mapping(v, path, {"id", "shape"}, {"size", "mesh", "pose", "dynamic", "description"})
+    d = doc.mapping(v, path, {"id", "shape"}, {"size", "mesh", "pose", "dynamic", "motion", "description"})
     oid = doc.ident(d["id"], _join(path, "id"), "obstacle")
     shape = doc.string(d["shape"], _join(path, "shape"), ("box", "cylinder", "sphere", "mesh"))
     want = {"box": 3, "cylinder": 2, "sphere": 1, "mesh": None}[shape]
@@ -452,7 +467,30 @@ def _obstacle(doc: _Doc, v: Any, path: str, base_dir: Path) -> ObstacleSpec:
         if "size" not in d:
             doc.fail(_join(path, "size"), "missing required key")
         size = doc.vector(d["size"], _join(path, "size"), want, positive=True)
-    return ObstacleSpec(oid, shape, size, mesh, doc.pose(d.get("pose", {}), _join(path, "pose")), doc.boolean(d.get("dynamic", False), _join(path, "dynamic")))
+    dynamic = doc.boolean(d.get("dynamic", False), _join(path, "dynamic"))
+    motion = None
+    if d.get("motion") is not None:
+        mp = _join(path, "motion")
+        if not dynamic:
+            doc.fail(mp, "only a dynamic obstacle can have a motion (set dynamic: true)")
+        md = doc.mapping(d["motion"], mp, {"waypoints"}, {"loop"})
+        wps = md["waypoints"]
+        if not isinstance(wps, list) or len(wps) < 2:
+            doc.fail(_join(mp, "waypoints"), f"expected a list of at least 2 poses with times, got {_kind(wps)}")
+        pts, last = [], None
+        for i, w in enumerate(wps):
+            wp = f"{mp}.waypoints[{i}]"
+            wd = doc.mapping(w, wp, {"t"}, {"xyz", "rpy", "quat"})
+            t = doc.number(wd["t"], _join(wp, "t"), lo=0)
+            if last is not None and t <= last:
+                doc.fail(_join(wp, "t"), f"time {t} is not after the previous waypoint's {last}")
+            last = t
+            pts.append(MotionPoint(doc.pose({k: x for k, x in wd.items() if k != "t"}, wp), t))
+        motion = Motion(tuple(pts), doc.boolean(md.get("loop", False), _join(mp, "loop")))
+    pose = doc.pose(d.get("pose", {}), _join(path, "pose"))
+    if motion is not None and "pose" not in d:
+        pose = motion.points[0].pose
+    return ObstacleSpec(oid, shape, size, mesh, pose, dynamic, motion)
 
 
 def _policy(doc: _Doc, v: Any, path: str) -> PolicySpec:

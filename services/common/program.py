@@ -72,3 +72,36 @@ class Trajectory:
 
 def trajectory(robot: RobotSpec) -> Trajectory:
     return Trajectory(robot.program, [j.velocity for j in robot.joints])
+
+
+def motion_pose(motion, t: float) -> np.ndarray:
+    """Pose of a scripted obstacle at run time t: smoothstep in position between points, orientation of the nearer point."""
+    pts = motion.points
+    span = pts[-1].t
+    if motion.loop and span > 0:
+        t = t % span
+    if t <= pts[0].t:
+        return pts[0].pose.copy()
+    if t >= span:
+        return pts[-1].pose.copy()
+    k = max(i for i, p in enumerate(pts) if p.t <= t)
+    a, b = pts[k], pts[k + 1]
+    u = (t - a.t) / (b.t - a.t)
+    h = u * u * (3.0 - 2.0 * u)
+    out = (a if u < 0.5 else b).pose.copy()
+    out[:3, 3] = a.pose[:3, 3] + (b.pose[:3, 3] - a.pose[:3, 3]) * h
+    return out
+
+
+def motion_velocity(motion, t: float) -> np.ndarray:
+    """Linear velocity (m/s) of a scripted obstacle at run time t."""
+    pts = motion.points
+    span = pts[-1].t
+    if motion.loop and span > 0:
+        t = t % span
+    if t <= pts[0].t or t >= span:
+        return np.zeros(3)
+    k = max(i for i, p in enumerate(pts) if p.t <= t)
+    a, b = pts[k], pts[k + 1]
+    u = (t - a.t) / (b.t - a.t)
+    return (b.pose[:3, 3] - a.pose[:3, 3]) * 6.0 * u * (1.0 - u) / (b.t - a.t)

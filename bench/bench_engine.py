@@ -1,0 +1,77 @@
+"""Benchmark: the exact engine vs the exhaustive python-fcl loop on a cell's program timeline.
+
+Prints, per robot, the median and p99 time of one whole query (all its links against
+everything else, after FK of every robot) for the engine and for the exhaustive loop, and
+the worst difference between the two answers (must be <= 1e-9 m).
+usage: python bench/bench_engine.py [CELL] [--samples N] [--exhaustive-every K]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from services.common.cell import load_cell  # noqa: E402
+from services.common.engine import Scene  # noqa: E402
+from services.common.program import motion_pose, trajectory  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("cell", nargs="?", default=str(Path(__file__).resolve().parent.parent / "cells" / "two_arm.yaml"))
+    ap.add_argument("--samples", type=int, default=500, help="instants along the program timeline")
+    ap.add_argument("--exhaustive-every", type=int, default=5, help="run the exhaustive loop on every K-th instant")
+    a = ap.parse_args()
+    cell = load_cell(a.cell)
+    scene = Scene(cell)
+    trajs = {r.id: trajectory(r) for r in cell.robots}
+    span = max(t.duration for t in trajs.values())
+    taus = np.linspace(0.0, span, a.samples)
+    fast = {r.id: [] for r in cell.robots}
+    slow = {r.id: [] for r in cell.robots}
+    worst = 0.0
+    stats = {r.id: {"hull": 0, "certified": 0, "exact": 0, "pairs": 0} for r in cell.robots}
+    for k, tau in enumerate(taus):
+        for o in cell.obstacles:
+            if o.motion:
+                scene.set_obstacle(o.id, motion_pose(o.motion, tau))
+        for r in cell.robots:
+            # the whole query: FK of every robot (a worker gets all joints each cycle), then the robot's links
+            t0 = time.perf_counter()
+            for rr in cell.robots:
+                scene.set_robot(rr.id, trajs[rr.id].position(tau))
+            res = scene.query(r.id)
+            fast[r.id].append(time.perf_counter() - t0)
+            for key in stats[r.id]:
+                stats[r.id][key] += res.stats.get(key, 0)
+            if k % a.exhaustive_every == 0:
+                t0 = time.perf_counter()
+                for rr in cell.robots:
+                    scene.set_robot(rr.id, trajs[rr.id].position(tau))
+                ref = scene.exhaustive(r.id)
+                slow[r.id].append(time.perf_counter() - t0)
+                for ln, pr in ref.links.items():
+                    worst = max(worst, abs(pr.distance - res.links[ln].distance))
+    print(f"cell {cell.name}: {a.samples} instants over {span:.2f} s of program")
+    for r in cell.robots:
+        f = np.array(fast[r.id]) * 1e3
+        s = np.array(slow[r.id]) * 1e3
+        n = a.samples
+        st = stats[r.id]
+        print(
+            f"  {r.id:6s} engine median {np.median(f):.3f} ms  p99 {np.percentile(f, 99):.3f} ms | "
+            f"exhaustive median {np.median(s):.2f} ms  p99 {np.percentile(s, 99):.2f} ms | "
+            f"per query: {st['pairs'] / n:.0f} pairs, {st['hull'] / n:.1f} hull, {st['certified'] / n:.1f} certified, {st['exact'] / n:.2f} BVH"
+        )
+    print(f"  worst |engine - exhaustive| over all per-link minima: {worst:.3e} m")
+    return 0 if worst <= 1e-9 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

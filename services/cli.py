@@ -1,0 +1,44 @@
+"""The `cellguard` command: one verb per service or tool, each in its own module, imported on use."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# verb -> (module with add_arguments(parser) and run(args) -> int, one-line help)
+VERBS = {
+    "check": ("services.tools.check", "validate a cell file (--json: print the resolved cell)"),
+    "distance": ("services.tools.distance", "exact minimum distances of every robot at given joints"),
+    "sim": ("services.controller_sim.main", "robot controller simulator serving the ASCII protocol over TCP"),
+    "gateway": ("services.gateway.main", "controller gateway: joints onto Zenoh, overrides to the controller"),
+    "router": ("services.router", "a Zenoh router for the services to meet at"),
+}
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser, or with ``only`` just that verb's options (importing one module, not all)."""
+    p = argparse.ArgumentParser(prog="cellguard", description="Exact mesh-distance collision avoidance for robot cells.")
+    sub = p.add_subparsers(dest="verb", metavar="VERB")
+    sub.required = True
+    for verb, (module, help_text) in VERBS.items():
+        sp = sub.add_parser(verb, help=help_text, description=help_text)
+        sp.set_defaults(_module=module)
+        if only is None or verb == only:
+            importlib.import_module(module).add_arguments(sp)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    only = argv[0] if argv and argv[0] in VERBS else ""
+    args = build_parser(only).parse_args(argv)
+    mod = importlib.import_module(args._module)
+    try:
+        return int(mod.run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

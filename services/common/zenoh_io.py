@@ -1,0 +1,95 @@
+"""The thin Zenoh layer every service shares: the same -c/--connect/--listen options, one way to open a session."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import sys
+
+from protocol.messages import ENCODING, Message, encode
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("zenoh")
+    g.add_argument("-c", "--config", metavar="CONFIG.json5", help="Zenoh configuration file (read first; flags override it)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect to (repeatable), e.g. tcp/10.0.0.2:7447")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="endpoint to listen on (repeatable)")
+    g.add_argument("--mode", choices=("peer", "client", "router"), help="Zenoh mode (default: peer, or the config file's)")
+
+
+def make_config(config: str | None = None, connect=(), listen=(), mode: str | None = None):
+    """File, then flags. Multicast scouting stays off unless the file turns it on; gossip on so peers behind one router find each other."""
+    import zenoh
+
+    if config:
+        try:
+            conf = zenoh.Config.from_file(config)
+        except Exception as exc:
+            raise SystemExit(f"error: cannot read Zenoh config {config}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+    if mode or not config:
+        conf.insert_json5("mode", json.dumps(mode or "peer"))
+    if json.loads(conf.get_json("scouting/multicast/enabled")) is None:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    if json.loads(conf.get_json("scouting/gossip/enabled")) is None:
+        conf.insert_json5("scouting/gossip/enabled", "true")
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return conf
+
+
+def open_session(args: argparse.Namespace):
+    import zenoh
+
+    conf = make_config(args.config, args.connect, args.listen, args.mode)
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:
+        raise SystemExit(f"error: cannot open Zenoh session ({exc})") from None
+
+
+def zenoh_encoding():
+    import zenoh
+
+    return zenoh.Encoding(ENCODING)
+
+
+class Outbox:
+    """Publishers by key, declared on first use; publishes encoded messages with the contract's encoding."""
+
+    def __init__(self, session):
+        self.session = session
+        self._pubs = {}
+        self._enc = zenoh_encoding()
+
+    def put(self, key: str, msg: Message) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            import zenoh
+
+            pub = self.session.declare_publisher(key, encoding=self._enc, congestion_control=zenoh.CongestionControl.DROP)
+            self._pubs[key] = pub
+        pub.put(encode(msg))
+
+    def close(self):
+        for p in self._pubs.values():
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        self._pubs.clear()
+
+
+def instance_id() -> str:
+    return f"{socket.gethostname().split('.')[0][:40]}-{os.getpid()}".replace("/", "_")
+
+
+def warn(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)

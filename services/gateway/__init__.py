@@ -1,0 +1,1 @@
+"""Controller gateway: polls joints onto Zenoh, forwards decided overrides to the controller."""

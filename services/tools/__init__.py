@@ -1,0 +1,1 @@
+"""Offline tools of the cellguard command (no Zenoh): check, distance."""

@@ -1,0 +1,122 @@
+"""Shared fixtures: free ports, a Zenoh router process, service processes with logs, a test-side Zenoh session."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+CELLS = ROOT / "cells"
+TWO_ARM = str(CELLS / "two_arm.yaml")
+PANEL = str(CELLS / "panel.yaml")
+sys.path.insert(0, str(ROOT))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Proc:
+    """A cellguard process started by a test; its output goes to a log file shown on failure."""
+
+    def __init__(self, args: list[str], log: Path, env=None):
+        self.args = args
+        self.log_path = log
+        self._log = open(log, "wb")
+        e = dict(os.environ)
+        e["PYTHONUNBUFFERED"] = "1"
+        e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
+        if env:
+            e.update(env)
+        self.p = subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=e, start_new_session=True)
+
+    def output(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def alive(self) -> bool:
+        return self.p.poll() is None
+
+    def stop(self, sig=signal.SIGTERM, timeout=5.0) -> int | None:
+        if self.p.poll() is None:
+            try:
+                os.killpg(self.p.pid, sig)
+            except ProcessLookupError:
+                pass
+            try:
+                self.p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.p.pid, signal.SIGKILL)
+                self.p.wait(5)
+        self._log.close()
+        return self.p.returncode
+
+    def kill9(self):
+        self.stop(signal.SIGKILL)
+
+    def wait_output(self, text: str, timeout=20.0) -> str:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            out = self.output()
+            if text in out:
+                return out
+            if not self.alive():
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"{' '.join(self.args)}: no {text!r} within {timeout}s; output:\n{self.output()}")
+
+
+@pytest.fixture
+def spawn(tmp_path, request):
+    """spawn(args) starts `cellguard ARGS` as its own process; all are stopped at the end of the test."""
+    procs: list[Proc] = []
+
+    def _spawn(args, name=None, env=None) -> Proc:
+        name = name or f"{len(procs)}-{args[0]}"
+        pr = Proc([str(a) for a in args], tmp_path / f"{name}.log", env)
+        procs.append(pr)
+        return pr
+
+    yield _spawn
+    for pr in procs:
+        pr.stop()
+    if request.node.rep_call.failed if hasattr(request.node, "rep_call") else False:
+        for pr in procs:
+            print(f"----- {' '.join(pr.args)} -----\n{pr.output()[-4000:]}")
+
+
+@pytest.hookimpl(tryfirst=True, hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    rep = outcome.get_result()
+    setattr(item, "rep_" + rep.when, rep)
+
+
+@pytest.fixture
+def router(spawn):
+    """A Zenoh router on a free loopback port; returns its endpoint."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    pr = spawn(["router", "--listen", endpoint], name="router")
+    pr.wait_output("router listening")
+    return endpoint
+
+
+@pytest.fixture
+def zsession(router):
+    """A test-side Zenoh peer session connected to the router."""
+    from services.common.zenoh_io import make_config
+    import zenoh
+
+    s = zenoh.open(make_config(None, [router], [], "peer"))
+    time.sleep(0.3)
+    yield s
+    s.close()
