@@ -261,12 +261,50 @@ def exact_pair(a: Body, b: Body) -> tuple[float, np.ndarray, np.ndarray]:
 
 
 def _contact_point(a: Body, b: Body, res) -> tuple[np.ndarray, np.ndarray]:
+    """A point on both surfaces where they meet: on an edge of one colliding triangle where it pierces the other."""
     cres = fcl.CollisionResult()
     if fcl.collide(a.obj, b.obj, _COLL_REQ, cres) and cres.contacts:
-        p = np.asarray(cres.contacts[0].pos, dtype=float)
-        return p, p.copy()
+        c = cres.contacts[0]
+        ta = a.R @ a.mesh.vertices[a.mesh.faces[c.b1]].T
+        tb = b.R @ b.mesh.vertices[b.mesh.faces[c.b2]].T
+        pt = _triangles_meet((ta.T + a.t), (tb.T + b.t))
+        if pt is None:
+            pt = np.asarray(c.pos, dtype=float)
+        return pt, pt.copy()
     p = np.asarray(res.nearest_points[0], dtype=float)
     return p, p.copy()
+
+
+def _triangles_meet(t1: np.ndarray, t2: np.ndarray) -> np.ndarray | None:
+    """A point common to two intersecting triangles (3x3 vertex rows), or None if none is found."""
+    for u, v in ((t1, t2), (t2, t1)):
+        for i in range(3):
+            hit = _segment_triangle(u[i], u[(i + 1) % 3], v)
+            if hit is not None:
+                return hit
+    return None
+
+
+def _segment_triangle(p0, p1, tri) -> np.ndarray | None:
+    e1, e2 = tri[1] - tri[0], tri[2] - tri[0]
+    d = p1 - p0
+    h = np.cross(d, e2)
+    det = float(e1 @ h)
+    if abs(det) < 1e-18:
+        return None
+    f = 1.0 / det
+    s = p0 - tri[0]
+    u = f * float(s @ h)
+    if u < -1e-12 or u > 1 + 1e-12:
+        return None
+    qv = np.cross(s, e1)
+    v = f * float(d @ qv)
+    if v < -1e-12 or u + v > 1 + 1e-12:
+        return None
+    t = f * float(e2 @ qv)
+    if t < -1e-12 or t > 1 + 1e-12:
+        return None
+    return p0 + t * d
 
 
 class Scene:

@@ -1,0 +1,137 @@
+"""The exact engine against the exhaustive python-fcl loop, and its witness points."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from conftest import PANEL, TWO_ARM
+from services.common.cell import load_cell, quat_matrix
+from services.common.engine import Scene, exact_pair
+
+TOL = 1e-9
+
+
+@pytest.fixture(scope="module")
+def two_arm():
+    return Scene(load_cell(TWO_ARM))
+
+
+@pytest.fixture(scope="module")
+def panel():
+    return Scene(load_cell(PANEL))
+
+
+def random_q(spec, rng):
+    return [rng.uniform(max(j.lower, -3.2), min(j.upper, 3.2)) for j in spec.joints]
+
+
+def assert_equal_to_exhaustive(scene, rid):
+    got = scene.query(rid)
+    ref = scene.exhaustive(rid)
+    assert set(got.links) == set(ref.links)
+    for ln, r in ref.links.items():
+        g = got.links[ln]
+        assert abs(g.distance - r.distance) <= TOL, (rid, ln, g, r)
+    assert abs(got.distance - ref.distance) <= TOL
+    return got, ref
+
+
+def world_mesh(scene, name):
+    b = scene.whole[name]
+    m = b.mesh.copy()
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = b.R, b.t
+    m.apply_transform(T)
+    return m
+
+
+def assert_witnesses(scene, rid, res):
+    """Witness points lie on the two surfaces and are `distance` apart."""
+    p, q = np.array(res.point), np.array(res.other_point)
+    if res.distance > 0:
+        assert abs(np.linalg.norm(p - q) - res.distance) <= 1e-9
+    for name, pt in ((f"{rid}:{res.link}", p), (res.other, q)):
+        _, dist, _ = trimesh.proximity.closest_point(world_mesh(scene, name), [pt])
+        assert dist[0] <= 1e-7, (name, dist[0])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_two_arm_random_configurations(two_arm, seed):
+    rng = np.random.default_rng(seed)
+    cell = two_arm.cell
+    contacts = 0
+    for _ in range(10):
+        for r in cell.robots:
+            two_arm.set_robot(r.id, random_q(r, rng))
+        for r in cell.robots:
+            got, _ = assert_equal_to_exhaustive(two_arm, r.id)
+            assert_witnesses(two_arm, r.id, got)
+            contacts += got.distance == 0.0
+    assert contacts < 20  # random poses are not all contact: the comparison is not trivially 0 == 0
+
+
+def test_panel_random_configurations_and_obstacle_moves(panel):
+    rng = np.random.default_rng(7)
+    r = panel.cell.robots[0]
+    for k in range(25):
+        panel.set_robot(r.id, random_q(r, rng))
+        xyz = rng.uniform([0.1, -0.4, 0.2], [0.6, 0.4, 0.9])
+        panel.set_obstacle("clamp", quat_matrix(xyz, rng.normal(size=4)))
+        got, _ = assert_equal_to_exhaustive(panel, r.id)
+        assert_witnesses(panel, r.id, got)
+
+
+def test_per_link_other_is_an_argmin(two_arm):
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        for r in two_arm.cell.robots:
+            two_arm.set_robot(r.id, random_q(r, rng))
+        got, _ = assert_equal_to_exhaustive(two_arm, "ur5")
+        for ln, g in got.links.items():
+            # the named object is at exactly the reported distance (ties may name either)
+            d, _, _ = exact_pair(two_arm.whole[f"ur5:{ln}"], two_arm.whole[g.other])
+            assert abs(d - g.distance) <= TOL
+
+
+def test_contact_is_zero_with_a_contact_point(two_arm):
+    cell = two_arm.cell
+    # both arms reach for the same point: interpenetrating
+    two_arm.set_robot("ur5", [-0.846, -1.22, 1.318, -1.669, -1.57, 0.0])
+    two_arm.set_robot("ur10", [0.416, -1.555, 2.085, -2.101, -1.57, 0.0])
+    got, ref = assert_equal_to_exhaustive(two_arm, "ur5")
+    assert got.distance == 0.0 and ref.distance == 0.0
+    assert got.other.startswith("ur10:")
+    assert got.point == got.other_point
+
+
+def test_link_subsets_union_equals_whole(two_arm):
+    rng = np.random.default_rng(5)
+    for r in two_arm.cell.robots:
+        two_arm.set_robot(r.id, random_q(r, rng))
+    whole = two_arm.query("ur10")
+    links = list(whole.links)
+    a, b = two_arm.query("ur10", links[::2]), two_arm.query("ur10", links[1::2])
+    merged = {**a.links, **b.links}
+    assert {k: v.distance for k, v in merged.items()} == {k: v.distance for k, v in whole.links.items()}
+    assert min(a.distance, b.distance) == whole.distance
+    with pytest.raises(KeyError):
+        two_arm.query("ur10", ["no_such_link"])
+
+
+def test_disabled_obstacle_is_ignored(panel):
+    r = panel.cell.robots[0]
+    panel.set_robot(r.id, r.program.waypoints[2].q)
+    with_all = panel.query(r.id)
+    panel.set_enabled("obstacle:panel", False)
+    try:
+        without = panel.query(r.id)
+        assert all(v.other != "obstacle:panel" for v in without.links.values())
+        assert without.distance >= with_all.distance
+    finally:
+        panel.set_enabled("obstacle:panel", True)
+
+
+def test_repeated_query_is_deterministic(two_arm):
+    a = two_arm.query("ur5").as_json()
+    b = two_arm.query("ur5").as_json()
+    assert a == b

@@ -1,0 +1,165 @@
+"""Keys and the message codec: round trips and rejections."""
+
+import json
+import math
+
+import msgspec
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocol import keys
+from protocol.errors import ProtocolError
+from protocol.messages import (
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    TYPE_OF_KIND,
+    Closest,
+    ControllerCommand,
+    DistanceReport,
+    JointState,
+    LinkDistance,
+    ObstaclePose,
+    Override,
+    SimTruth,
+    decode,
+    encode,
+    json_schema,
+)
+
+ids = st.from_regex(r"\A[A-Za-z0-9_.-]{1,20}\Z")
+
+
+@given(cell=ids, robot=ids, shard=ids, obstacle=ids, service=ids, inst=ids)
+def test_every_key_round_trips(cell, robot, shard, obstacle, service, inst):
+    built = [
+        keys.joints(cell, robot),
+        keys.distance(cell, robot, shard),
+        keys.closest(cell, robot),
+        keys.override(cell, robot),
+        keys.command(cell, robot),
+        keys.obstacle_pose(cell, obstacle),
+        keys.sim_truth(cell),
+        keys.alive(cell, service, inst),
+        keys.cell_description(cell),
+    ]
+    for k in built:
+        parsed = keys.parse(k)
+        assert parsed.cell == cell
+        assert keys.build(parsed) == k
+    assert keys.parse(built[1]).shard == shard and keys.parse(built[1]).robot == robot
+    assert keys.parse(built[5]).obstacle == obstacle
+    assert keys.parse(built[7]).service == service
+
+
+def test_key_layout_matches_design():
+    assert keys.joints("two_arm", "ur5") == "cellguard/two_arm/robot/ur5/joints"
+    assert keys.distance("c", "r", "0of2") == "cellguard/c/robot/r/distance/0of2"
+    assert keys.closest("c", "r") == "cellguard/c/robot/r/closest"
+    assert keys.override("c", "r") == "cellguard/c/robot/r/override"
+    assert keys.obstacle_pose("c", "o") == "cellguard/c/obstacle/o/pose"
+    assert keys.sim_truth("c") == "cellguard/c/sim/truth"
+    assert keys.alive("c", "worker", "h-1") == "cellguard/c/alive/worker/h-1"
+    assert keys.cell_description("c") == "cellguard/c/cell"
+    assert keys.everything("c") == "cellguard/c/**"
+
+
+@pytest.mark.parametrize(
+    "bad",
+    ["", "cellguard", "cellguard/c", "other/c/robot/r/joints", "cellguard/c/robot/r", "cellguard/c/robot/r/joints/x",
+     "cellguard/c/robot/*/joints", "cellguard/c/robot/r/distance", "cellguard/c/nope", "cellguard/c d/cell"],
+)
+def test_unmatched_keys_are_errors_naming_the_key(bad):
+    with pytest.raises(ProtocolError) as ei:
+        keys.parse(bad)
+    assert repr(bad) in str(ei.value)
+
+
+def test_builders_reject_bad_ids():
+    for bad in ["", "a/b", "a*", "x" * 65, "a b", "**"]:
+        with pytest.raises(ProtocolError, match="invalid robot id"):
+            keys.joints("c", bad)
+
+
+def samples():
+    return [
+        JointState(cell="c", robot="r", cycle=3, stamp_ns=10, received_ns=11, positions=(0.1, -2.0), velocities=(0.0, 1.5), override=0.5, state="RUN"),
+        ObstaclePose(cell="c", obstacle="o", stamp_ns=5, position=(1.0, 2.0, 3.0), orientation=(0.0, 0.0, 0.0, 1.0), velocity=(0.1, 0.0, 0.0)),
+        ObstaclePose(cell="c", obstacle="o", stamp_ns=5, position=(1.0, 2.0, 3.0)),
+        DistanceReport(cell="c", robot="r", shard="0of1", cycle=3, stamp_ns=10, distance=0.25, link="l", other="obstacle:o",
+                       point=(0.0, 0.0, 0.0), other_point=(0.25, 0.0, 0.0), links={"l": LinkDistance(0.25, "obstacle:o")}, compute_ns=900000),
+        Closest(cell="c", robot="r", cycle=3, stamp_ns=10, distance=0.25, link="l", other="obstacle:o", point=(0.0, 0.0, 0.0),
+                other_point=(0.25, 0.0, 0.0), point_velocity=(0.1, 0.0, 0.0), other_velocity=(0.0, 0.0, 0.0), approach_speed=0.1,
+                link_speed=0.1, link_accel=0.0, link_jerk=0.0, complete=True),
+        Override(cell="c", robot="r", cycle=3, stamp_ns=10, value=0.75, hold=False, policy="constant", law="rate_independent",
+                 distance=0.25, d_min=0.02, d_max=0.45, approaching=True, reason="warning"),
+        ControllerCommand(cell="c", robot="r", cycle=4, stamp_ns=12, override_cycle=3, value=0.75, hold=False, reason="override",
+                          acked=True, rtt_ns=100000, latency_ns=200000),
+        SimTruth(cell="c", tick=9, stamp_ns=10, robots={"r": (0.1, 0.2)}),
+    ]
+
+
+@pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).__name__)
+def test_codec_round_trip(msg):
+    data = encode(msg)
+    assert json.loads(data)["schema_version"] == SCHEMA_VERSION
+    assert decode(data, type(msg)) == msg
+    assert decode(data.decode(), type(msg)) == msg
+
+
+@pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).__name__)
+def test_codec_rejections(msg):
+    cls = type(msg)
+    good = json.loads(encode(msg))
+    cases = {
+        "not json": b"{not json",
+        "empty": b"",
+        "array": b"[1,2]",
+        "unknown version": json.dumps({**good, "schema_version": 99}).encode(),
+        "missing field": json.dumps({k: v for k, v in good.items() if k != "cell"}).encode(),
+        "unknown field": json.dumps({**good, "bogus": 1}).encode(),
+        "NaN": encode(msg).replace(b'"stamp_ns":', b'"nan_here":NaN,"stamp_ns":'),
+        "inf literal": encode(msg).replace(b'"stamp_ns":', b'"stamp_ns":1e999,"x":'),
+        "wrong type": json.dumps({**good, "cell": 5}).encode(),
+    }
+    for name, payload in cases.items():
+        with pytest.raises(ProtocolError) as ei:
+            decode(payload, cls)
+        assert cls.__name__ in str(ei.value), name
+    with pytest.raises(ProtocolError, match="unknown schema_version 99"):
+        decode(cases["unknown version"], cls)
+
+
+def test_out_of_range_values_rejected():
+    o = json.loads(encode(samples()[5]))
+    for bad in ({"value": 1.5}, {"value": -0.1}, {"distance": -1.0}, {"cycle": -1}):
+        with pytest.raises(ProtocolError):
+            decode(json.dumps({**o, **bad}), Override)
+
+
+def test_encode_rejects_non_finite():
+    m = samples()[0]
+    for bad in (math.nan, math.inf, -math.inf):
+        with pytest.raises(ProtocolError, match="finite"):
+            encode(msgspec.structs.replace(m, positions=(0.0, bad)))
+    with pytest.raises(ProtocolError):
+        encode({"cell": "c"})
+
+
+@given(st.binary(max_size=300))
+@settings(max_examples=300)
+def test_decode_never_raises_anything_else(data):
+    for cls in MESSAGE_TYPES.values():
+        try:
+            decode(data, cls)
+        except ProtocolError:
+            pass
+
+
+def test_json_schema_per_type_and_kind_map():
+    for name, cls in MESSAGE_TYPES.items():
+        sch = json_schema(cls)
+        assert sch["title"] == name
+        json.dumps(sch)
+    for kind, cls in TYPE_OF_KIND.items():
+        assert kind in keys.KINDS and cls in MESSAGE_TYPES.values()

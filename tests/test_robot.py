@@ -1,0 +1,86 @@
+"""Robot geometry: URDF resolution, forward kinematics against hand-computed poses, point velocities."""
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import PANEL, TWO_ARM
+from services.common.cell import load_cell
+from services.common.robot import RobotModel
+
+# UR5 joint origins from its URDF, chained by hand at q = 0: shoulder 0.089159 up; upper arm
+# 0.13585 along y, then turned by Ry(pi/2); elbow (0, -0.1197, 0.425) in that frame is
+# (+0.425, -0.1197, 0); wrist 1 adds 0.39225 along x and turns to Ry(pi); wrist 2 adds 0.093
+# along y; wrist 3 adds 0.09465 along the turned z (world -z).
+UR5_WRIST3_AT_ZERO = np.array([0.425 + 0.39225, 0.13585 - 0.1197 + 0.093, 0.089159 - 0.09465])
+
+
+@pytest.fixture(scope="module")
+def ur5():
+    return RobotModel(load_cell(TWO_ARM).robot("ur5"))
+
+
+@pytest.fixture(scope="module")
+def ur10():
+    return RobotModel(load_cell(TWO_ARM).robot("ur10"))
+
+
+def test_fk_matches_hand_computed_pose(ur5):
+    T = ur5.fk(np.zeros(6))
+    assert np.allclose(T["wrist_3_link"][:3, 3], UR5_WRIST3_AT_ZERO, atol=1e-12)
+    # wrist 3 frame: Ry(pi) about the base -> x flips, z flips
+    assert np.allclose(T["wrist_3_link"][:3, :3], np.diag([-1.0, 1.0, -1.0]), atol=1e-9)
+    # pan by +90 degrees turns everything about the base z axis
+    Tp = ur5.fk([math.pi / 2, 0, 0, 0, 0, 0])
+    x, y, z = UR5_WRIST3_AT_ZERO
+    assert np.allclose(Tp["wrist_3_link"][:3, 3], [-y, x, z], atol=1e-9)
+
+
+def test_base_pose_and_tool_on_flange(ur10):
+    cell = load_cell(TWO_ARM)
+    spec = cell.robot("ur10")
+    T = ur10.fk(np.zeros(6))
+    # the UR10 stands at x = 1 m turned by pi: its base link origin is there
+    assert np.allclose(T["base_link"][:3, 3], [1.0, 0.0, 0.0])
+    assert np.allclose(T["tool"], T[spec.tool.link] @ spec.tool.pose)
+    assert "tool" in ur10.links and "tool" in ur10.link_meshes()
+
+
+def test_link_meshes_resolve_package_uris(ur5):
+    meshes = ur5.link_meshes()
+    assert set(meshes) == set(ur5.links)
+    assert len(meshes["upper_arm_link"].faces) == 1176  # the UR5 collision STL
+    assert sum(len(meshes[ln].faces) for ln in ur5.links if ln not in ("tool", "ee_link")) == 5328
+
+
+def test_point_velocity_matches_finite_difference(ur5):
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        q = rng.uniform(-2, 2, 6)
+        qd = rng.uniform(-1, 1, 6)
+        for link in ("forearm_link", "wrist_3_link", "tool"):
+            T = ur5.fk(q)[link]
+            local = np.array([0.03, -0.02, 0.05, 1.0])
+            p = (T @ local)[:3]
+            v = ur5.point_velocity(q, qd, link, p)
+            h = 1e-6
+            fd = ((ur5.fk(q + qd * h)[link] @ local)[:3] - (ur5.fk(q - qd * h)[link] @ local)[:3]) / (2 * h)
+            assert np.allclose(v, fd, atol=1e-7)
+
+
+def test_base_link_point_does_not_move(ur5):
+    assert np.allclose(ur5.point_velocity(np.zeros(6), np.ones(6), "base_link", [0.1, 0, 0]), 0)
+
+
+def test_bad_joint_vectors(ur5):
+    with pytest.raises(ValueError, match="expected 6 joint values"):
+        ur5.fk([0, 0])
+    with pytest.raises(ValueError, match="finite"):
+        ur5.fk([0, 0, 0, float("nan"), 0, 0])
+
+
+def test_seven_dof_arm_loads():
+    m = RobotModel(load_cell(PANEL).robots[0])
+    T = m.fk(np.zeros(7))
+    assert "tool" in T and len(m.joint_names) == 7
