@@ -75,7 +75,9 @@ class DistanceReport(Message, frozen=True, kw_only=True):
     links: dict[str, LinkDistance]
     compute_ns: Ns
     skipped: Annotated[int, msgspec.Meta(ge=0)] = 0  # cycles dropped since the previous report
-    unknown: tuple[str, ...] = ()  # obstacles with no recent pose: the report is not safe
+    unknown: tuple[str, ...] = ()  # robots/obstacles with no recent data: the report is not safe
+    inputs: dict[str, int] = {}  # robot -> cycle of the joints used (another robot's may lag ours)
+    poses: dict[str, int] = {}  # dynamic obstacle -> stamp_ns of the pose used
 
 
 class Closest(Message, frozen=True, kw_only=True):

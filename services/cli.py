@@ -12,6 +12,13 @@ VERBS = {
     "distance": ("services.tools.distance", "exact minimum distances of every robot at given joints"),
     "sim": ("services.controller_sim.main", "robot controller simulator serving the ASCII protocol over TCP"),
     "gateway": ("services.gateway.main", "controller gateway: joints onto Zenoh, overrides to the controller"),
+    "worker": ("services.worker.main", "distance worker: exact minimum distances of one robot (or shard) per cycle"),
+    "aggregator": ("services.aggregator.main", "collects a robot's shards per cycle, picks the closest link, adds witness velocities"),
+    "decider": ("services.decider.main", "turns each robot's closest distance into a speed override (or HOLD)"),
+    "resume": ("services.tools.resume", "release a latched HOLD of a robot"),
+    "record": ("services.recorder.main", "record every message of a cell to MCAP"),
+    "replay": ("services.replay.main", "republish a recorded MCAP trace on Zenoh (or --check it offline)"),
+    "monitor": ("services.monitor.main", "live terminal view of a cell, fed only by Zenoh"),
     "router": ("services.router", "a Zenoh router for the services to meet at"),
 }
 

@@ -40,7 +40,8 @@ class Proc:
         self.p = subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=e, start_new_session=True)
 
     def output(self) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text(errors="replace")
 
     def alive(self) -> bool:

@@ -4,18 +4,27 @@ Exactness: every pair (link, other object) is either computed with python-fcl's 
 distance (the exhaustive answer), certified by a convex-hull query whose lower and upper
 bounds agree within CERT_TOL, or skipped because a proven lower bound is already no better
 than the best exact value for that link. Lower bounds used for skipping:
-  - bounding spheres: |c_a - c_b| - r_a - r_b;
+  - covering spheres: |c_a - c_b| - r_a - r_b, with |c_a - c_b| computed from a Gram
+    matrix and the rounding of that formula subtracted inside the square root;
   - hull support gap along a direction n: min_b n.b - max_a n.a over the hull vertices,
     valid for any n (GJK only supplies a good n, so its rounding cannot make it unsafe).
 A hull query is accepted as the exact value only when both hull witness points lie on
 the original mesh surfaces (then d_mesh <= |p - q|) and |p - q| minus the support-gap
 bound is below CERT_TOL.
 
-Each mesh is held as parts that partition its triangles (the connected components of a
-tool built from primitives, spatial clusters of a large link mesh). The distance to a mesh
-is the minimum over its triangles, so the minimum over its parts is the same number, while
-the parts' hulls are tighter and more often certifiable. The exhaustive reference keeps
+Each mesh is held as a tree of parts: every node's children partition its triangles (the
+connected components of a tool built from primitives, spatial clusters of a large link
+mesh, and deeper 2-way clusters of parts whose hull strays from their surface). The
+distance to a mesh is the minimum over its triangles, so the minimum over the children of
+any node is the same number, while the children's hulls are tighter and more often
+certifiable. A pair whose certification fails is split on the side(s) whose hull witness
+is off its surface (the other side's hull already touches its surface there), and every
+child pair starts from the parent's bound (a child pair is at least as far as its parent
+pair). Leaves that still fail get the exact BVH distance. The exhaustive reference keeps
 the whole meshes.
+
+Forward kinematics is a precomputed product of per-joint matrices (cos/sin-weighted), checked
+at start-up against RobotModel.fk; unchanged joint values (bit-identical) keep their poses.
 """
 
 from __future__ import annotations
@@ -30,7 +39,7 @@ import trimesh
 
 from services.common import meshes as meshlib
 from services.common.cell import Cell, ObstacleSpec
-from services.common.robot import RobotModel
+from services.common.robot import TOOL_LINK, RobotModel
 
 CERT_TOL = 5e-10  # m: certified hull values are within this of the BVH distance
 SURFACE_TOL = 1e-10  # m: a hull witness point this close to the mesh is on its surface
@@ -50,9 +59,11 @@ def obstacle_mesh(o: ObstacleSpec) -> trimesh.Trimesh:
     return m
 
 
-TREE_DEPTH = 1
+TREE_DEPTH = 3  # levels of parts below a whole mesh
 LEAF_FACES = 64  # parts are split until they have at most this many triangles
-SPLIT_WAYS = 4
+SPLIT_WAYS = 4  # clusters of the first split
+DEEP_MIN_FACES = 96  # deeper splits only for parts this large ...
+DEEP_CONCAVITY = 2e-3  # m: ... whose hull strays this far from their surface
 
 
 def split_mesh(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
@@ -112,11 +123,20 @@ def _sphere_cover(mesh: trimesh.Trimesh, center: np.ndarray, radius: float) -> t
 
 def _sphere_bounds(pa: list, pb: list) -> np.ndarray:
     """Lower bound on the distance of every pair (a, b): the closest pair of their covering spheres."""
-    ca = np.concatenate([x.world_spheres() for x in pa])
-    cb = np.concatenate([y.world_spheres() for y in pb])
-    ra = np.concatenate([x.sph_r for x in pa])
-    rb = np.concatenate([y.sph_r for y in pb])
-    d = np.sqrt(((ca[:, None, :] - cb[None, :, :]) ** 2).sum(axis=2)) - ra[:, None] - rb[None, :]
+    ca = np.concatenate([x.world_spheres() for x in pa]) if len(pa) > 1 else pa[0].world_spheres()
+    cb = np.concatenate([y.world_spheres() for y in pb]) if len(pb) > 1 else pb[0].world_spheres()
+    ra = np.concatenate([x.sph_r for x in pa]) if len(pa) > 1 else pa[0].sph_r
+    rb = np.concatenate([y.sph_r for y in pb]) if len(pb) > 1 else pb[0].sph_r
+    na = np.einsum("ij,ij->i", ca, ca)
+    nb = np.einsum("ij,ij->i", cb, cb)
+    s = na[:, None] + nb[None, :]
+    # |a-b|^2 = |a|^2 + |b|^2 - 2 a.b is off by at most ~8 eps (|a|^2 + |b|^2): subtract 4e-15 (|a|^2 + |b|^2)
+    # before the root so the bound stays below the true centre distance.
+    d2 = s * (1.0 - 4e-15) - 2.0 * (ca @ cb.T)
+    np.maximum(d2, 0.0, out=d2)
+    d = np.sqrt(d2, out=d2)
+    d -= ra[:, None]
+    d -= rb[None, :]
     return np.maximum(d.reshape(len(pa), SPHERES, len(pb), SPHERES).min(axis=(1, 3)), 0.0)
 
 
@@ -129,11 +149,18 @@ def _hull_ok(m: trimesh.Trimesh) -> bool:
 
 
 class Body:
-    """A rigid mesh with its BVH, hull and bounding sphere, and its current pose in the cell."""
+    """A rigid mesh (a whole mesh or a part of one) with its BVH, hull and covering spheres.
 
-    __slots__ = ("name", "robot", "link", "mesh", "bvh", "obj", "hull_v", "hull_obj", "convex", "center", "radius", "R", "t", "dirty", "_pt", "children", "sph_c", "sph_r", "_vw", "_sw")
+    Parts share their whole mesh's pose through ``src``; fcl transforms and world-frame
+    copies of hull vertices and spheres are refreshed lazily when the pose version changes.
+    """
 
-    def __init__(self, name: str, robot: str | None, link: str, mesh: trimesh.Trimesh):
+    __slots__ = (
+        "name", "robot", "link", "mesh", "bvh", "obj", "hull_v", "hull_obj", "convex", "center", "radius",
+        "_R", "_t", "ver", "src", "_tf_ver", "_vw_ver", "_sw_ver", "_pt", "children", "sph_c", "sph_r", "_vw", "_sw",
+    )  # fmt: skip
+
+    def __init__(self, name: str, robot: str | None, link: str, mesh: trimesh.Trimesh, src: Body | None = None):
         self.name, self.robot, self.link, self.mesh = name, robot, link, mesh
         v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
         f = np.ascontiguousarray(mesh.faces, dtype=np.int32)
@@ -152,61 +179,97 @@ class Body:
         self.center = (lo + hi) / 2
         self.radius = float(np.max(np.linalg.norm(v - self.center, axis=1))) * (1 + 1e-12) + 1e-12
         self.sph_c, self.sph_r = _sphere_cover(mesh, self.center, self.radius)
-        self.R, self.t = _EYE3.copy(), np.zeros(3)
-        self.dirty = True
+        self._R, self._t = _EYE3.copy(), np.zeros(3)
+        self.ver = 0
+        self.src = src if src is not None else self
+        self._tf_ver = self._vw_ver = self._sw_ver = -1
         self.children: list[Body] | None = None
         self._vw = None
         self._sw = None
         self._pt = fcl.CollisionObject(fcl.Sphere(0.0), fcl.Transform())
 
+    @property
+    def R(self) -> np.ndarray:
+        """Rotation to the cell frame (a part's is its whole mesh's)."""
+        return self.src._R
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.src._t
+
     def set_pose(self, T: np.ndarray):
-        self.R = T[:3, :3]
-        self.t = T[:3, 3]
-        self.dirty = True
-        self._vw = None
-        self._sw = None
-        if self.children:
-            for c in self.children:
-                c.set_pose(T)
+        # In place: a scene keeps every whole body's pose in one array (see Scene._bounds0),
+        # and a caller's array changed later must not move the body behind the engine's back.
+        self._R[...] = T[:3, :3]
+        self._t[...] = T[:3, 3]
+        self.ver += 1
 
     def build_tree(self, depth: int = 0) -> None:
         """Children that partition this body's triangles, recursively, for the query to descend into."""
         if depth >= TREE_DEPTH:
             return
-        pieces = split_mesh(self.mesh)
+        if depth == 0:
+            pieces = split_mesh(self.mesh)
+        elif len(self.mesh.faces) >= DEEP_MIN_FACES and self._concavity() > DEEP_CONCAVITY:
+            pieces = _cluster(self.mesh, 2)
+            if not (len(pieces) > 1 and all(_hull_ok(p) for p in pieces)):
+                pieces = [self.mesh]
+        else:
+            return
         if len(pieces) > 1:
-            self.children = [Body(self.name, self.robot, self.link, pm) for pm in pieces]
+            self.children = [Body(self.name, self.robot, self.link, pm, self.src) for pm in pieces]
             for c in self.children:
                 c.build_tree(depth + 1)
+
+    def _concavity(self) -> float:
+        """How far the hull's faces stray from the surface (at their centroids), in the local frame."""
+        h = self.mesh.convex_hull
+        worst = 0.0
+        tf = fcl.Transform()
+        self.obj.setTransform(tf)
+        for c in h.triangles_center:
+            self._pt.setTranslation(c)
+            worst = max(worst, fcl.distance(self._pt, self.obj, _REQ_PLAIN))
+        self._tf_ver = -1
+        return worst
 
     def leaves(self) -> int:
         return 1 if not self.children else sum(c.leaves() for c in self.children)
 
     def sync(self):
-        if self.dirty:
-            tf = fcl.Transform(self.R, self.t)
+        s = self.src
+        if self._tf_ver != s.ver:
+            tf = fcl.Transform(s._R, s._t)
             self.obj.setTransform(tf)
             self.hull_obj.setTransform(tf)
-            self.dirty = False
+            self._tf_ver = s.ver
 
     def world_spheres(self) -> np.ndarray:
-        sw = self._sw
-        if sw is None:
-            sw = self._sw = self.sph_c @ self.R.T + self.t
-        return sw
+        s = self.src
+        if self._sw_ver != s.ver:
+            self._sw = self.sph_c @ s._R.T + s._t
+            self._sw_ver = s.ver
+        return self._sw
 
     def world_center(self) -> np.ndarray:
-        return self.R @ self.center + self.t
+        s = self.src
+        return s._R @ self.center + s._t
+
+    def world_hull(self) -> np.ndarray:
+        """Hull vertices in the cell frame (cached per pose)."""
+        s = self.src
+        if self._vw_ver != s.ver:
+            self._vw = self.hull_v @ s._R.T + s._t
+            self._vw_ver = s.ver
+        return self._vw
 
     def support(self, n: np.ndarray) -> float:
         """max over hull vertices of n . x in the cell frame."""
-        vw = self._vw
-        if vw is None:
-            vw = self._vw = self.hull_v @ self.R.T + self.t
-        return (vw @ n).max()
+        return float((self.world_hull() @ n).max())
 
     def surface_distance(self, p: np.ndarray) -> float:
         """Distance from a cell-frame point to this mesh's surface."""
+        self.sync()
         self._pt.setTranslation(p)
         return fcl.distance(self._pt, self.obj, _REQ_PLAIN)
 
@@ -307,6 +370,66 @@ def _segment_triangle(p0, p1, tri) -> np.ndarray | None:
     return p0 + t * d
 
 
+def _fast_fk(model: RobotModel):
+    """FK as products of precomputed per-joint matrices: child = parent @ (M0 + cos*Mc + sin*Ms).
+
+    Returns a function q -> {link: 4x4} for the model's geometry links, or None when the model
+    does not have the expected structure or disagrees with RobotModel.fk (then that is used).
+    """
+    try:
+        steps = []
+        for j in model._chain:
+            O = np.asarray(j.origin, dtype=float)
+            a = np.asarray(j.axis, dtype=float)
+            M0, Mc, Ms = O.copy(), np.zeros((4, 4)), np.zeros((4, 4))
+            if j.kind == "revolute":
+                K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+                aa = np.outer(a, a)
+                M0[:3, :3] = O[:3, :3] @ aa
+                Mc[:3, :3] = O[:3, :3] @ (_EYE3 - aa)
+                Ms[:3, :3] = O[:3, :3] @ K
+            elif j.kind == "prismatic":
+                Mc = None
+                Ms[:3, 3] = O[:3, :3] @ a  # translation along the axis: M0 + v * Ms
+            elif j.kind != "fixed":
+                return None
+            steps.append((j.parent, j.child, j.kind, j.index, float(j.multiplier), float(j.offset), M0, Mc, Ms))
+        root, base = model.root, np.asarray(model.spec.base, dtype=float)
+        tool = model.spec.tool
+        tool_link, tool_pose = (tool.link, np.asarray(tool.pose, dtype=float)) if tool else (None, None)
+        links = tuple(model.links)
+    except Exception:
+        return None
+    cos, sin = math.cos, math.sin
+
+    def fk(q) -> dict[str, np.ndarray]:
+        T = {root: base}
+        for parent, child, kind, idx, mult, off, M0, Mc, Ms in steps:
+            P = T[parent]
+            if kind == "fixed":
+                T[child] = P @ M0
+            elif kind == "revolute":
+                v = q[idx] * mult + off
+                T[child] = P @ (M0 + cos(v) * Mc + sin(v) * Ms)
+            else:
+                T[child] = P @ (M0 + (q[idx] * mult + off) * Ms)
+        if tool_link is not None:
+            T[TOOL_LINK] = T[tool_link] @ tool_pose
+        return {ln: T[ln] for ln in links}
+
+    rng = np.random.default_rng(0)
+    n = len(model.joint_names)
+    try:
+        for _ in range(8):
+            q = tuple(float(x) for x in rng.uniform(-3.2, 3.2, n))
+            ref, got = model.fk(np.array(q)), fk(q)
+            if any(np.max(np.abs(ref[ln] - got[ln])) > 1e-12 for ln in links):
+                return None
+    except Exception:
+        return None
+    return fk
+
+
 class Scene:
     """Every body of a cell with its current pose; queries one robot's links against all other bodies."""
 
@@ -319,10 +442,24 @@ class Scene:
             m = self.models[r.id]
             for ln, mesh in m.link_meshes().items():
                 self._add(f"{r.id}:{ln}", r.id, ln, mesh)
+        self._fk = {r.id: _fast_fk(self.models[r.id]) for r in cell.robots}
+        self._q: dict[str, tuple] = {}
+        self._link_bodies = {r.id: [(self.whole[f"{r.id}:{ln}"]) for ln in self.models[r.id].links] for r in cell.robots}
         for o in cell.obstacles:
             self._add(f"obstacle:{o.id}", None, o.id, obstacle_mesh(o))
             self.set_obstacle(o.id, o.pose)
         self.enabled = {name: True for name in self.whole}
+        # One pose array for all whole bodies (their _R/_t become views of its rows) and their
+        # covering spheres, so the first bounds of a query come from a few array operations.
+        bodies = list(self.whole.values())
+        self._index = {b.name: i for i, b in enumerate(bodies)}
+        self._Rs = np.array([b._R for b in bodies])
+        self._ts = np.array([b._t for b in bodies])
+        for i, b in enumerate(bodies):
+            b._R, b._t = self._Rs[i], self._ts[i]
+        self._sph_c = np.array([b.sph_c for b in bodies])
+        self._sph_r = np.array([b.sph_r for b in bodies])
+        self._geo: dict[tuple, tuple] = {}
         for r in cell.robots:
             self.set_robot(r.id, r.program.waypoints[0].q)
 
@@ -335,12 +472,32 @@ class Scene:
         return [f"{rid}:{ln}" for ln in self.models[rid].links]
 
     def set_robot(self, rid: str, q) -> None:
-        T = self.models[rid].fk(q)
-        for ln in self.models[rid].links:
-            self.whole[f"{rid}:{ln}"].set_pose(T[ln])
+        fk = self._fk.get(rid)
+        m = self.models[rid]
+        try:
+            qt = tuple(map(float, q))
+        except (TypeError, ValueError):
+            qt = None
+        if fk is None or qt is None or len(qt) != len(m.joint_names) or not all(map(math.isfinite, qt)):
+            T = m.fk(q)  # the model's own checks raise on a malformed q
+            for ln in m.links:
+                self.whole[f"{rid}:{ln}"].set_pose(T[ln])
+            self._q.pop(rid, None)
+            return
+        if self._q.get(rid) == qt:
+            return  # the same joint values give the same poses
+        T = fk(qt)
+        for b in self._link_bodies[rid]:
+            b.set_pose(T[b.link])
+        self._q[rid] = qt
 
     def set_obstacle(self, oid: str, T: np.ndarray) -> None:
         self.whole[f"obstacle:{oid}"].set_pose(np.asarray(T, dtype=float))
+
+    def set_enabled_robot(self, rid: str, on: bool) -> None:
+        """Enable or disable every link of a robot (a robot whose joints are unknown is left out and reported)."""
+        for ln in self.models[rid].links:
+            self.enabled[f"{rid}:{ln}"] = on
 
     def set_enabled(self, name: str, on: bool) -> None:
         """Disable a body (e.g. an obstacle whose pose is unknown) so queries ignore it."""
@@ -364,78 +521,115 @@ class Scene:
         own, others = self.own(rid, links), self.others(rid)
         if not others:
             raise ValueError(f"robot {rid}: nothing else in the cell to measure against")
-        lb0 = _sphere_bounds(own, others)
+        lb0 = self._bounds0(own, others).tolist()
         stats = {"pairs": len(own) * len(others), "hull": 0, "certified": 0, "split": 0, "exact": 0, "cached": 0}
         per_link = {a.link: self._link_min(a, others, lb0[i], stats) for i, a in enumerate(own)}
         best = min(per_link, key=lambda ln: per_link[ln].distance)
         r = per_link[best]
         return QueryResult(r.distance, best, r.other, r.point, r.other_point, per_link, stats)
 
-    def _link_min(self, link: Body, others: list[Body], lb0: np.ndarray, stats: dict) -> PairResult:
+    def _bounds0(self, own: list[Body], others: list[Body]) -> np.ndarray:
+        """_sphere_bounds(own, others) for whole bodies, from the scene's pose arrays in one pass."""
+        key = (tuple(b.name for b in own), tuple(b.name for b in others))
+        g = self._geo.get(key)
+        if g is None:
+            ia = np.array([self._index[b.name] for b in own])
+            ib = np.array([self._index[b.name] for b in others])
+            # sphere-major order (row k * n + i: sphere k of body i) so both minima reduce over
+            # contiguous blocks, which numpy does far faster than over a short trailing axis
+            ra = self._sph_r[ia].T.ravel()
+            rb = self._sph_r[ib].T.ravel()
+            g = self._geo[key] = (ia, ib, ra[:, None] + rb[None, :])
+        ia, ib, rr = g
+        no, nt = len(ia), len(ib)
+        W = self._sph_c @ self._Rs.transpose(0, 2, 1)
+        W += self._ts[:, None, :]
+        ca = W[ia].transpose(1, 0, 2).reshape(-1, 3)
+        cb = W[ib].transpose(1, 0, 2).reshape(-1, 3)
+        na = np.einsum("ij,ij->i", ca, ca)
+        nb = np.einsum("ij,ij->i", cb, cb)
+        # |a-b|^2 = |a|^2 + |b|^2 - 2 a.b is off by at most ~8 eps (|a|^2 + |b|^2): subtract 4e-15 (|a|^2 + |b|^2)
+        # before the root so the bound stays below the true centre distance.
+        d2 = np.add.outer(na * (1.0 - 4e-15), nb * (1.0 - 4e-15))
+        d2 -= (2.0 * ca) @ cb.T
+        np.maximum(d2, 0.0, out=d2)
+        np.sqrt(d2, out=d2)
+        d2 -= rr
+        m = d2.reshape(SPHERES, no, SPHERES * nt).min(axis=0).reshape(no, SPHERES, nt).min(axis=1)
+        return np.maximum(m, 0.0, out=m)
+
+    def _link_min(self, link: Body, others: list[Body], lb0: list, stats: dict) -> PairResult:
         # Best-first over bounds that only grow: 0 sphere, 1 hull support gap, then either a
-        # certified hull value, a split into the two meshes' parts, or (parts) the exact BVH
-        # distance. A pair is refined only while its bound is the smallest left, so the work
-        # stops once the best exact value is no worse than every remaining bound.
-        tick = 0
-        heap = []
-        for j, x in enumerate(lb0):
-            heap.append((float(x), 0, tick, link, others[j], None))
-            tick += 1
+        # certified hull value, a split into parts, or (leaves) the exact BVH distance. A pair
+        # is refined only while its bound is the smallest left, so the work stops once the
+        # best exact value is no worse than every remaining bound.
+        heap = [(x, 0, j, link, others[j], None) for j, x in enumerate(lb0)]
+        tick = len(heap)
         heapq.heapify(heap)
+        push, pop = heapq.heappush, heapq.heappop
         best = math.inf
         found = None
         while heap:
-            bound, level, _, a, b, hull = heapq.heappop(heap)
+            bound, level, _, a, b, hull = pop(heap)
             if bound >= best:
                 break
             if level == 0:
                 lb, hull = self._hull_bound(a, b, stats)
-                lb = max(lb, bound)
+                if lb < bound:
+                    lb = bound
                 if lb < best:
-                    heapq.heappush(heap, (lb, 1, tick, a, b, hull))
+                    push(heap, (lb, 1, tick, a, b, hull))
                     tick += 1
-            elif level == 1:
-                cert = self._certify(a, b, bound, hull, stats)
-                if cert is not None:
-                    if cert[0] < best:
-                        best, found = cert[0], (cert[0], b, cert[1], cert[2])
-                    continue
-                pa, pb = a.children, b.children
-                # Overlapping hulls: near or in contact; one BVH query settles it faster than descending.
-                if (pa is None and pb is None) or hull is None:
-                    heapq.heappush(heap, (bound, 2, tick, a, b, None))
-                    tick += 1
-                    continue
-                # d(A, B) = min over part pairs, and each part pair is at least d(A, B) >= bound.
-                stats["split"] += 1
-                pa = pa if pa is not None else [a]
-                pb = pb if pb is not None else [b]
-                sa = _sphere_bounds(pa, pb)
-                for ia, x in enumerate(pa):
-                    for ib, y in enumerate(pb):
-                        sb = max(float(sa[ia, ib]), bound)
-                        if sb < best:
-                            heapq.heappush(heap, (sb, 0, tick, x, y, None))
-                            tick += 1
-            else:
+                continue
+            if level == 2:
                 d, p, q = self._exact_cached(a, b, stats)
                 if d < best:
                     best, found = d, (d, b, p, q)
+                continue
+            pa, pb = a.children, b.children
+            if hull is None:
+                # Overlapping hulls: near or in contact; one BVH query settles it faster than descending.
+                push(heap, (bound, 2, tick, a, b, None))
+                tick += 1
+                continue
+            norm, p, q = hull
+            # Certify: both witnesses on their surfaces and the gap closed (see the module docstring).
+            ea = 0.0 if a.convex else a.surface_distance(p)
+            eb = 0.0 if b.convex else b.surface_distance(q)
+            if ea <= SURFACE_TOL and eb <= SURFACE_TOL and norm + ea + eb - bound <= CERT_TOL:
+                stats["certified"] += 1
+                if norm < best:
+                    best, found = norm, (norm, b, p, q)
+                continue
+            # Split the side(s) whose witness is off the surface; an on-surface side's hull is
+            # already right where it matters. d(A, B) = min over child pairs, each >= d(A, B) >= bound.
+            sa = pa is not None and (ea > SURFACE_TOL or pb is None or eb <= SURFACE_TOL)
+            sb = pb is not None and (eb > SURFACE_TOL or pa is None or ea <= SURFACE_TOL)
+            if not (sa or sb):
+                push(heap, (bound, 2, tick, a, b, None))
+                tick += 1
+                continue
+            stats["split"] += 1
+            for x in pa if sa else (a,):
+                for y in pb if sb else (b,):
+                    push(heap, (bound, 0, tick, x, y, None))
+                    tick += 1
         d, b, p, q = found
         return PairResult(d, b.name, tuple(map(float, p)), tuple(map(float, q)))
 
     def _exact_cached(self, a: Body, b: Body, stats: dict):
         """BVH distance, reused while the pair's relative pose is bit-identical (e.g. a base link and a fixed obstacle)."""
-        rel = np.concatenate(((a.R.T @ b.R).ravel(), a.R.T @ (b.t - a.t)))
+        A, B = a.src, b.src
+        rel = np.concatenate(((A._R.T @ B._R).ravel(), A._R.T @ (B._t - A._t)))
         key = (id(a), id(b))
         hit = self._cache.get(key)
         if hit is not None and np.array_equal(hit[0], rel):
             stats["cached"] += 1
             _, d, pa, qa = hit
-            return d, a.R @ pa + a.t, a.R @ qa + a.t
+            return d, A._R @ pa + A._t, A._R @ qa + A._t
         stats["exact"] += 1
         d, p, q = exact_pair(a, b)
-        self._cache[key] = (rel, d, a.R.T @ (p - a.t), a.R.T @ (q - a.t))
+        self._cache[key] = (rel, d, A._R.T @ (p - A._t), A._R.T @ (q - A._t))
         return d, p, q
 
     @staticmethod
@@ -448,16 +642,15 @@ class Scene:
         dh = fcl.distance(a.hull_obj, b.hull_obj, _REQ_HULL, res)
         if not dh > 0.0:
             return 0.0, None
-        p = np.asarray(res.nearest_points[0], dtype=float)
-        q = np.asarray(res.nearest_points[1], dtype=float)
+        p, q = res.nearest_points
         gap = q - p
-        norm = math.sqrt(float(gap @ gap))
+        norm = math.sqrt(gap @ gap)
         if not norm > 0.0 or not math.isfinite(norm):
             return 0.0, None
         n = gap / norm
         # Support functions over hull vertices bound the mesh distance from below for any n,
         # so GJK's own tolerance only loosens the bound, never makes it unsafe.
-        lb = -b.support(-n) - a.support(n)
+        lb = float((b.world_hull() @ n).min()) - float((a.world_hull() @ n).max())
         lb = lb - 1e-12 * (1.0 + abs(lb))
         if lb < 0.0:
             lb = 0.0

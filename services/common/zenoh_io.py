@@ -93,3 +93,76 @@ def instance_id() -> str:
 
 def warn(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
+
+
+class Inbox:
+    """Samples of several subscriptions, tagged, in arrival order, for one loop to take.
+
+    The Zenoh callbacks only append to a queue (cheap under the GIL); all work happens in the
+    loop's thread, which waits with a timeout so signals are handled.
+    """
+
+    def __init__(self, session):
+        import queue
+
+        self.session = session
+        self._q = queue.SimpleQueue()
+        self._subs = []
+        self._Empty = queue.Empty
+
+    def subscribe(self, key: str, tag) -> None:
+        put = self._q.put
+        self._subs.append(self.session.declare_subscriber(key, lambda s, tag=tag: put((tag, s))))
+
+    def get(self, timeout: float):
+        """(tag, sample) or None after ``timeout`` seconds."""
+        try:
+            return self._q.get(timeout=timeout)
+        except self._Empty:
+            return None
+
+    def get_nowait(self):
+        try:
+            return self._q.get_nowait()
+        except self._Empty:
+            return None
+
+    def close(self):
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+
+
+class RateLimitedLog:
+    """One stderr line per kind of problem per interval, with how many were suppressed."""
+
+    def __init__(self, prefix: str, interval_s: float = 5.0):
+        self.prefix = prefix
+        self.interval = interval_s
+        self._last: dict[str, float] = {}
+        self._count: dict[str, int] = {}
+
+    def __call__(self, kind: str, message: str, now_s: float) -> None:
+        n = self._count.get(kind, 0) + 1
+        self._count[kind] = n
+        last = self._last.get(kind)
+        if last is None or now_s - last >= self.interval:
+            self._last[kind] = now_s
+            warn(f"{self.prefix}: {message} ({n} {kind} so far)")
+
+
+def stop_flag():
+    """A flag set by SIGTERM/SIGINT, for a loop to end cleanly."""
+    import signal
+    import threading
+
+    ev = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: ev.set())
+    return ev
+
+
+def liveliness_token(session, key: str):
+    return session.liveliness().declare_token(key)

@@ -1,0 +1,93 @@
+"""`cellguard aggregator CELL`: the Zenoh shell around the aggregator's step."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from protocol import keys
+from protocol.errors import ProtocolError
+from protocol.messages import DistanceReport, JointState, ObstaclePose, decode
+from services.common.cell import CellError, load_cell
+from services.common.zenoh_io import Inbox, Outbox, RateLimitedLog, add_zenoh_arguments, instance_id, liveliness_token, open_session, stop_flag
+
+JOINTS, POSE, REPORT = 0, 1, 2
+
+
+def add_arguments(p) -> None:
+    p.add_argument("cell", metavar="CELL", help="cell file, or with --cell-from-network the cell's name")
+    p.add_argument("--deadline-ms", type=float, default=None, metavar="MS",
+                   help="wait this long for all shards of a cycle before publishing it incomplete (default: 2 cycles of the cell rate)")
+    p.add_argument("--cell-from-network", action="store_true", help="fetch the cell from the cellguard/<cell>/cell queryable")
+    add_zenoh_arguments(p)
+
+
+def run(args) -> int:
+    from services.aggregator.core import Aggregator
+
+    session = None
+    try:
+        if args.cell_from_network:
+            session = open_session(args)
+            from services.common.cellshare import fetch
+
+            cell = fetch(session, args.cell)
+        else:
+            cell = load_cell(args.cell)
+    except CellError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        if session is not None:
+            session.close()
+        return 2
+    deadline_s = (args.deadline_ms / 1000.0) if args.deadline_ms else 2.0 / cell.rate_hz
+    if not deadline_s > 0:
+        print("error: --deadline-ms must be > 0", file=sys.stderr)
+        return 2
+    agg = Aggregator(cell, int(deadline_s * 1e9))
+    session = session or open_session(args)
+    stop = stop_flag()
+    inbox = Inbox(session)
+    inbox.subscribe(keys.all_joints(cell.name), JOINTS)
+    inbox.subscribe(keys.all_obstacle_poses(cell.name), POSE)
+    inbox.subscribe(keys.all_distances(cell.name), REPORT)
+    out = Outbox(session)
+    token = liveliness_token(session, keys.alive(cell.name, "aggregator", instance_id()))
+    log = RateLimitedLog("aggregator")
+    print(f"aggregator ready: {len(cell.robots)} robots, deadline {deadline_s * 1e3:.1f} ms", flush=True)
+    published = incomplete = 0
+    # Wake at least a few times per deadline so incomplete cycles go out on time.
+    wait = max(min(deadline_s / 4, 0.05), 0.0005)
+    try:
+        while not stop.is_set():
+            item = inbox.get(wait)
+            while item is not None:
+                tag, sample = item
+                now = time.time_ns()
+                try:
+                    payload = sample.payload.to_bytes()
+                    why = None
+                    if tag == REPORT:
+                        closest, why = agg.on_report(decode(payload, DistanceReport), now)
+                        for c in closest:
+                            out.put(keys.closest(cell.name, c.robot), c)
+                            published += 1
+                    elif tag == JOINTS:
+                        why = agg.on_joints(decode(payload, JointState), now)
+                    else:
+                        why = agg.on_obstacle(decode(payload, ObstaclePose))
+                    if why:
+                        log("refused", f"{sample.key_expr}: {why}", time.monotonic())
+                except ProtocolError as exc:
+                    log("malformed", f"{sample.key_expr}: {exc}", time.monotonic())
+                item = inbox.get_nowait()
+            for c in agg.tick(time.time_ns()):
+                out.put(keys.closest(cell.name, c.robot), c)
+                published += 1
+                incomplete += 1
+    finally:
+        inbox.close()
+        out.close()
+        token.undeclare()
+        session.close()
+    print(f"aggregator: {published} closest published ({incomplete} incomplete), {agg.rejected} inputs refused", flush=True)
+    return 0

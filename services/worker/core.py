@@ -1,0 +1,176 @@
+"""The worker's pure step: fold joint states and obstacle poses in, compute the newest cycle's distances out."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.messages import DistanceReport, JointState, LinkDistance, ObstaclePose
+from services.common.cell import Cell, quat_matrix, shard_links
+from services.common.engine import Scene
+
+
+def shard_name(k: int, n: int) -> str:
+    """The shard chunk of the distance key: shard k (0-based) of n, e.g. "0of2"."""
+    return f"{k}of{n}"
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """`--shard K/N` with 0 <= K < N."""
+    k, sep, n = text.partition("/")
+    if not sep or not k.isdigit() or not n.isdigit() or not 0 <= int(k) < int(n):
+        raise ValueError(f"--shard must be K/N with 0 <= K < N, got {text!r}")
+    return int(k), int(n)
+
+
+@dataclass
+class _Pose:
+    stamp_ns: int
+    T: np.ndarray
+
+
+@dataclass
+class WorkerState:
+    joints: dict[str, JointState] = field(default_factory=dict)  # newest per robot
+    poses: dict[str, _Pose] = field(default_factory=dict)  # newest per dynamic obstacle
+    last_cycle: int = -1  # newest cycle computed
+    rejected: int = 0
+    own_arrival_ns: int = 0  # when our robot's newest joints came
+
+
+class Worker:
+    """One robot's shard: the newest cycle only, never a backlog."""
+
+    # Another robot's joints may lag ours by this many cycles before it counts as unknown.
+    MAX_LAG_CYCLES = 2
+    # How long to wait for the other robots' joints of our cycle (the gateway sends them back to back).
+    SAME_CYCLE_WAIT_NS = 1_000_000
+
+    def __init__(self, cell: Cell, robot: str, shard: tuple[int, int] = (0, 1), scene: Scene | None = None):
+        self.cell = cell
+        self.robot = robot
+        self.spec = cell.robot(robot)
+        k, n = shard
+        self.shard = shard_name(k, n)
+        self.links = shard_links(cell, robot, k, n)
+        self.scene = scene or Scene(cell)
+        self.state = WorkerState()
+        self.max_age_ns = int(cell.max_pose_age_s * 1e9)
+        self.dynamic = [o.id for o in cell.obstacles if o.dynamic]
+        self._joint_counts = {r.id: len(r.joints) for r in cell.robots}
+
+    def on_joints(self, msg: JointState, now_ns: int = 0) -> str | None:
+        """Take a joint state; returns why it was refused, or None."""
+        if msg.cell != self.cell.name or msg.robot not in self._joint_counts:
+            return self._refuse(f"joints for unknown cell/robot {msg.cell}/{msg.robot}")
+        if len(msg.positions) != self._joint_counts[msg.robot]:
+            return self._refuse(f"joints of {msg.robot}: {len(msg.positions)} values, expected {self._joint_counts[msg.robot]}")
+        old = self.state.joints.get(msg.robot)
+        if old is not None and msg.cycle < old.cycle:
+            return self._refuse(f"joints of {msg.robot}: cycle {msg.cycle} older than {old.cycle}")
+        self.state.joints[msg.robot] = msg
+        if msg.robot == self.robot and (old is None or msg.cycle > old.cycle):
+            self.state.own_arrival_ns = now_ns
+        return None
+
+    def on_obstacle(self, msg: ObstaclePose) -> str | None:
+        if msg.cell != self.cell.name or msg.obstacle not in self.dynamic:
+            return self._refuse(f"pose for unknown or static obstacle {msg.cell}/{msg.obstacle}")
+        old = self.state.poses.get(msg.obstacle)
+        if old is not None and msg.stamp_ns < old.stamp_ns:
+            return self._refuse(f"pose of {msg.obstacle}: stamp older than the last one")
+        try:
+            T = quat_matrix(msg.position, msg.orientation)
+        except ValueError as exc:
+            return self._refuse(f"pose of {msg.obstacle}: {exc}")
+        self.state.poses[msg.obstacle] = _Pose(msg.stamp_ns, T)
+        return None
+
+    def _refuse(self, why: str) -> str:
+        self.state.rejected += 1
+        return why
+
+    def ready(self, now_ns: int | None = None) -> bool:
+        """A new cycle of ours to compute, with every robot's joints of that cycle (or waited long enough for them)."""
+        own = self.state.joints.get(self.robot)
+        if own is None or own.cycle <= self.state.last_cycle:
+            return False
+        if all(js.cycle >= own.cycle for js in self.state.joints.values()) and len(self.state.joints) == len(self._joint_counts):
+            return True
+        return now_ns is None or now_ns - self.state.own_arrival_ns >= self.SAME_CYCLE_WAIT_NS
+
+    def wait_left_ns(self, now_ns: int) -> int:
+        """How long ``ready`` may still wait for the other robots' joints."""
+        return max(self.SAME_CYCLE_WAIT_NS - (now_ns - self.state.own_arrival_ns), 0)
+
+    def compute(self, timer=lambda: 0) -> DistanceReport | None:
+        """The report for the newest cycle of our robot's joints, or None if it was already done.
+
+        ``timer`` (ns) only measures compute time; the result does not depend on it.
+        """
+        own = self.state.joints.get(self.robot)
+        if own is None or own.cycle <= self.state.last_cycle:
+            return None
+        t0 = timer()
+        cycle, stamp = own.cycle, own.stamp_ns
+        unknown = []
+        inputs: dict[str, int] = {}
+        poses: dict[str, int] = {}
+        for r in self.cell.robots:
+            js = self.state.joints.get(r.id)
+            if js is not None and js.cycle > cycle:
+                js = None  # newer than ours: not this cycle's pose (our own newer joints arrive next)
+            if js is None or js.cycle < cycle - self.MAX_LAG_CYCLES:
+                unknown.append(r.id)
+                self.scene.set_enabled_robot(r.id, r.id == self.robot)
+                continue
+            self.scene.set_enabled_robot(r.id, True)
+            self.scene.set_robot(r.id, js.positions)
+            inputs[r.id] = js.cycle
+        for oid in self.dynamic:
+            pose = self.state.poses.get(oid)
+            name = f"obstacle:{oid}"
+            # Judged against the joints' own stamp, so a replay decides the same.
+            if pose is None or stamp - pose.stamp_ns > self.max_age_ns:
+                unknown.append(f"obstacle:{oid}")
+                self.scene.set_enabled(name, False)
+            else:
+                self.scene.set_enabled(name, True)
+                self.scene.set_obstacle(oid, pose.T)
+                poses[oid] = pose.stamp_ns
+        unknown = [u for u in unknown if u != self.robot]
+        try:
+            res = self.scene.query(self.robot, self.links)
+        except ValueError:
+            # nothing known to measure against: report contact so that nothing downstream speeds up
+            res = None
+        skipped = 0 if self.state.last_cycle < 0 else max(cycle - self.state.last_cycle - 1, 0)
+        self.state.last_cycle = cycle
+        if res is None:
+            zero = (0.0, 0.0, 0.0)
+            return DistanceReport(
+                cell=self.cell.name, robot=self.robot, shard=self.shard, cycle=cycle, stamp_ns=stamp, distance=0.0,
+                link=self.links[0], other="unknown", point=zero, other_point=zero,
+                links={ln: LinkDistance(0.0, "unknown") for ln in self.links},
+                compute_ns=max(int(timer() - t0), 0), skipped=skipped, unknown=tuple(unknown) or ("everything",),
+                inputs=inputs, poses=poses,
+            )
+        return DistanceReport(
+            cell=self.cell.name,
+            robot=self.robot,
+            shard=self.shard,
+            cycle=cycle,
+            stamp_ns=stamp,
+            distance=res.distance,
+            link=res.link,
+            other=res.other,
+            point=res.point,
+            other_point=res.other_point,
+            links={ln: LinkDistance(r.distance, r.other) for ln, r in res.links.items()},
+            compute_ns=max(int(timer() - t0), 0),
+            skipped=skipped,
+            unknown=tuple(unknown),
+            inputs=inputs,
+            poses=poses,
+        )

@@ -1,0 +1,92 @@
+"""`cellguard worker CELL --robot R [--shard K/N]`: the Zenoh shell around the worker's step."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from protocol import keys
+from protocol.errors import ProtocolError
+from protocol.messages import JointState, ObstaclePose, decode
+from services.common.cell import CellError, load_cell
+from services.common.zenoh_io import Inbox, Outbox, RateLimitedLog, add_zenoh_arguments, instance_id, liveliness_token, open_session, stop_flag
+
+JOINTS, POSE = 0, 1
+
+
+def add_arguments(p) -> None:
+    p.add_argument("cell", metavar="CELL", help="cell file, or with --cell-from-network the cell's name")
+    p.add_argument("--robot", required=True, help="robot id")
+    p.add_argument("--shard", default="0/1", metavar="K/N", help="this worker's shard K (0-based) of N (default 0/1: all links)")
+    p.add_argument("--cell-from-network", action="store_true", help="fetch the cell from the cellguard/<cell>/cell queryable")
+    add_zenoh_arguments(p)
+
+
+def run(args) -> int:
+    from services.worker.core import Worker, parse_shard
+
+    try:
+        shard = parse_shard(args.shard)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    session = None
+    try:
+        if args.cell_from_network:
+            session = open_session(args)
+            from services.common.cellshare import fetch
+
+            cell = fetch(session, args.cell)
+        else:
+            cell = load_cell(args.cell)
+        cell.robot(args.robot)
+        worker = Worker(cell, args.robot, shard)
+    except (CellError, KeyError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        if session is not None:
+            session.close()
+        return 2
+    session = session or open_session(args)
+    stop = stop_flag()
+    inbox = Inbox(session)
+    inbox.subscribe(keys.all_joints(cell.name), JOINTS)
+    inbox.subscribe(keys.all_obstacle_poses(cell.name), POSE)
+    out = Outbox(session)
+    token = liveliness_token(session, keys.alive(cell.name, "worker", f"{args.robot}-{worker.shard}-{instance_id()}"))
+    key = keys.distance(cell.name, args.robot, worker.shard)
+    log = RateLimitedLog(f"worker {args.robot}/{worker.shard}")
+    print(f"worker {args.robot} shard {worker.shard} ready: {len(worker.links)} links", flush=True)
+    reports = 0
+    try:
+        wait = 0.2
+        while not stop.is_set():
+            item = inbox.get(wait)
+            # Take everything queued, then compute only the newest cycle: never a backlog.
+            while item is not None:
+                tag, sample = item
+                try:
+                    if tag == JOINTS:
+                        why = worker.on_joints(decode(sample.payload.to_bytes(), JointState), time.monotonic_ns())
+                    else:
+                        why = worker.on_obstacle(decode(sample.payload.to_bytes(), ObstaclePose))
+                    if why:
+                        log("refused", f"{sample.key_expr}: {why}", time.monotonic())
+                except ProtocolError as exc:
+                    log("malformed", f"{sample.key_expr}: {exc}", time.monotonic())
+                item = inbox.get_nowait()
+            now = time.monotonic_ns()
+            if worker.ready(now):
+                out.put(key, worker.compute(time.perf_counter_ns))
+                reports += 1
+                wait = 0.2
+            elif worker.ready(None):
+                wait = max(worker.wait_left_ns(now) / 1e9, 0.0001)  # waiting for the other robots' joints
+            else:
+                wait = 0.2
+    finally:
+        inbox.close()
+        out.close()
+        token.undeclare()
+        session.close()
+    print(f"worker {args.robot}/{worker.shard}: {reports} reports, {worker.state.rejected} inputs refused", flush=True)
+    return 0

@@ -1,0 +1,187 @@
+"""Integration: real sim, gateway, workers and aggregator processes over loopback Zenoh."""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+import zenoh
+
+from conftest import PANEL, TWO_ARM, free_port
+from protocol import keys
+from protocol.messages import Closest, DistanceReport, JointState, ObstaclePose, Override, decode, encode
+from services.common.cell import load_cell
+from services.common.engine import Scene
+
+
+class Watch:
+    """Collects joints, reports and closest of a cell; optionally answers each cycle with override 1.0."""
+
+    def __init__(self, zs, cell, passthrough=True):
+        self.zs, self.cell = zs, cell
+        self.joints = defaultdict(dict)  # cycle -> robot -> JointState
+        self.reports = defaultdict(dict)  # (robot, cycle) -> shard -> report
+        self.closest = defaultdict(list)  # robot -> [Closest]
+        self.pubs = {r.id: zs.declare_publisher(keys.override(cell.name, r.id)) for r in cell.robots}
+        self.passthrough = passthrough
+        self.subs = [
+            zs.declare_subscriber(keys.all_joints(cell.name), self._joints),
+            zs.declare_subscriber(keys.all_distances(cell.name), self._report),
+            zs.declare_subscriber(keys.all_closest(cell.name), self._closest),
+        ]
+
+    def _joints(self, s):
+        m = decode(s.payload.to_bytes(), JointState)
+        self.joints[m.cycle][m.robot] = m
+        if self.passthrough:
+            o = Override(cell=m.cell, robot=m.robot, cycle=m.cycle, stamp_ns=time.time_ns(), value=1.0, hold=False, policy="constant",
+                         law="linear", distance=1.0, d_min=0.02, d_max=0.45, approaching=False, reason="clear")
+            self.pubs[m.robot].put(encode(o))
+
+    def _report(self, s):
+        m = decode(s.payload.to_bytes(), DistanceReport)
+        self.reports[(m.robot, m.cycle)][m.shard] = m
+
+    def _closest(self, s):
+        m = decode(s.payload.to_bytes(), Closest)
+        self.closest[m.robot].append(m)
+
+    def wait(self, cond, timeout=20.0, what="condition"):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if cond():
+                return
+            time.sleep(0.05)
+        raise AssertionError(f"timed out waiting for {what}")
+
+    def close(self):
+        for s in self.subs:
+            s.undeclare()
+
+
+def cell_copy(tmp_path, src, **changes) -> Path:
+    d = yaml.safe_load(Path(src).read_text())
+    for r in d["robots"]:
+        if r.get("tool"):
+            r["tool"]["mesh"] = str(Path(src).parent / r["tool"]["mesh"])
+    d.update(changes)
+    p = tmp_path / Path(src).name
+    p.write_text(yaml.safe_dump(d))
+    return p
+
+
+def start_controller(spawn, router, cell_path, *extra):
+    port = free_port()
+    spawn(["sim", cell_path, "--port", port, "--truth", "--connect", router, *extra], name="sim").wait_output("sim listening")
+    spawn(["gateway", cell_path, "--controller", f"127.0.0.1:{port}", "--connect", router], name="gateway").wait_output("gateway connected")
+
+
+def test_workers_and_shards_give_the_engine_answer(spawn, router, zsession, tmp_path):
+    path = cell_copy(tmp_path, TWO_ARM, sharding={"ur10": 2})
+    cell = load_cell(path)
+    w = Watch(zsession, cell)
+    try:
+        for args in (["--robot", "ur5"], ["--robot", "ur10", "--shard", "0/2"], ["--robot", "ur10", "--shard", "1/2"],
+                     ["--robot", "ur10", "--shard", "0/1"]):
+            spawn(["worker", path, *args, "--connect", router], name="worker-" + "-".join(args[1:]).replace("/", "of")).wait_output("ready")
+        # four workers on two cores: give the shards time to line up on the same cycles
+        spawn(["aggregator", path, "--deadline-ms", "30", "--connect", router], name="aggregator").wait_output("aggregator ready")
+        start_controller(spawn, router, path)
+        w.wait(lambda: len(w.closest["ur5"]) > 300 and len(w.closest["ur10"]) > 300, what="closest of both robots")
+        scene = Scene(cell)
+        checked = 0
+        lagged = 0
+        for (rid, cycle), shards in sorted(w.reports.items())[50::40]:
+            # each report names the cycle of every robot's joints it used
+            used = next(iter(shards.values())).inputs
+            lagged += any(c != cycle for c in used.values())
+            if set(used) != {"ur5", "ur10"} or any(c not in w.joints or r not in w.joints[c] for r, c in used.items()):
+                continue
+            for r, c in used.items():
+                scene.set_robot(r, w.joints[c][r].positions)
+            if any(rep.inputs != used for rep in shards.values()):
+                continue  # shards of this cycle that saw different joints are not comparable to each other
+            ref = scene.exhaustive(rid)
+            if rid == "ur10" and {"0of2", "1of2", "0of1"} <= set(shards):
+                merged = {**shards["0of2"].links, **shards["1of2"].links}
+                assert {k: v.distance for k, v in merged.items()} == {k: v.distance for k, v in shards["0of1"].links.items()}
+                assert min(shards["0of2"].distance, shards["1of2"].distance) == shards["0of1"].distance
+            for rep in shards.values():
+                for ln, v in rep.links.items():
+                    assert abs(v.distance - ref.links[ln].distance) <= 1e-9
+                checked += 1
+        assert checked >= 10
+        # the robots moved: the distances seen are not one constant
+        assert np.ptp([c.distance for c in w.closest["ur5"]]) > 0.05
+        complete = [c for c in w.closest["ur10"] if c.complete]
+        missing = defaultdict(int)
+        for c in w.closest["ur10"]:
+            missing[c.missing] += 1
+        assert len(complete) > 0.5 * len(w.closest["ur10"]), dict(missing)
+        # the 0of1 worker is not a shard of this cell's ur10: the aggregator refused it, never merged it
+        cycles = [c.cycle for c in w.closest["ur5"]]
+        assert cycles == sorted(cycles) and len(set(cycles)) == len(cycles)
+    finally:
+        w.close()
+
+
+def test_killing_a_worker_makes_its_robot_incomplete(spawn, router, zsession):
+    cell = load_cell(TWO_ARM)
+    w = Watch(zsession, cell)
+    try:
+        w5 = spawn(["worker", TWO_ARM, "--robot", "ur5", "--connect", router], name="w5")
+        w5.wait_output("ready")
+        spawn(["worker", TWO_ARM, "--robot", "ur10", "--connect", router], name="w10").wait_output("ready")
+        spawn(["aggregator", TWO_ARM, "--connect", router], name="agg").wait_output("aggregator ready")
+        start_controller(spawn, router, TWO_ARM)
+        w.wait(lambda: sum(c.complete for c in w.closest["ur5"]) > 50, what="complete closest")
+        w5.kill9()
+        t_kill = time.monotonic()
+        n = len(w.closest["ur5"])
+        w.wait(lambda: any(not c.complete for c in w.closest["ur5"][n:]), timeout=5, what="incomplete after kill")
+        late = [c for c in w.closest["ur5"][n:] if not c.complete]
+        assert late[0].missing == ("0of1",) and late[0].distance == 0.0
+        assert time.monotonic() - t_kill < 2.0
+        # ur10 is still served
+        m = len(w.closest["ur10"])
+        w.wait(lambda: sum(c.complete for c in w.closest["ur10"][m:]) > 20, what="ur10 still complete")
+    finally:
+        w.close()
+
+
+def test_dynamic_obstacle_moving_toward_the_robot(spawn, router, zsession):
+    cell = load_cell(PANEL)
+    w = Watch(zsession, cell, passthrough=False)  # no overrides: the gateway holds the arm still
+    pub = zsession.declare_publisher(keys.obstacle_pose(cell.name, "clamp"))
+    try:
+        spawn(["worker", PANEL, "--robot", "xarm7", "--connect", router], name="worker").wait_output("ready")
+        spawn(["aggregator", PANEL, "--connect", router], name="agg").wait_output("aggregator ready")
+        start_controller(spawn, router, PANEL, "--no-obstacles")
+        w.wait(lambda: len(w.closest["xarm7"]) > 20, what="closest")
+        # without a pose the clamp is unknown: incomplete
+        assert not w.closest["xarm7"][-1].complete and "unknown:obstacle:clamp" in w.closest["xarm7"][-1].missing
+
+        def sweep(y0, y1, vy, seconds=1.0):
+            t0 = time.monotonic()
+            seen = len(w.closest["xarm7"])
+            while (t := time.monotonic() - t0) < seconds:
+                y = y0 + (y1 - y0) * t / seconds
+                pub.put(encode(ObstaclePose(cell="panel", obstacle="clamp", stamp_ns=time.time_ns(), position=(0.1, y, 0.55),
+                                            velocity=(0.0, vy, 0.0))))
+                time.sleep(0.005)
+            return [c for c in w.closest["xarm7"][seen:] if c.complete and c.other == "obstacle:clamp"]
+
+        # the arm is held at home, its torch hanging at y = -0.17; the clamp comes in along +y and leaves again
+        toward = sweep(-0.6, -0.4, +0.2)
+        away = sweep(-0.4, -0.6, -0.2)
+        assert len(toward) > 20 and len(away) > 20
+        assert toward[-1].distance < toward[0].distance and away[-1].distance > away[0].distance
+        assert np.median([c.approach_speed for c in toward]) > 0.05
+        assert np.median([c.approach_speed for c in away]) < -0.05
+        assert all(c.other_velocity[1] == pytest.approx(0.2) for c in toward)
+    finally:
+        w.close()
