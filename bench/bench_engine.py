@@ -2,7 +2,9 @@
 
 Prints, per robot, the median and p99 time of one whole query (all its links against
 everything else, after FK of every robot) for the engine and for the exhaustive loop, and
-the worst difference between the two answers (must be <= 1e-9 m).
+the worst difference between the two answers (must be <= 1e-9 m). Each robot gets its own
+Scene, as each robot's worker process has: a scene shared between robots would let the
+second query of an instant skip FK (unchanged joints keep their poses), which no worker sees.
 usage: python bench/bench_engine.py [CELL] [--samples N] [--exhaustive-every K]
 """
 
@@ -29,7 +31,7 @@ def main() -> int:
     ap.add_argument("--exhaustive-every", type=int, default=5, help="run the exhaustive loop on every K-th instant")
     a = ap.parse_args()
     cell = load_cell(a.cell)
-    scene = Scene(cell)
+    scenes = {r.id: Scene(cell) for r in cell.robots}
     trajs = {r.id: trajectory(r) for r in cell.robots}
     span = max(t.duration for t in trajs.values())
     taus = np.linspace(0.0, span, a.samples)
@@ -38,10 +40,11 @@ def main() -> int:
     worst = 0.0
     stats = {r.id: {"hull": 0, "certified": 0, "exact": 0, "pairs": 0} for r in cell.robots}
     for k, tau in enumerate(taus):
-        for o in cell.obstacles:
-            if o.motion:
-                scene.set_obstacle(o.id, motion_pose(o.motion, tau))
         for r in cell.robots:
+            scene = scenes[r.id]
+            for o in cell.obstacles:
+                if o.motion:
+                    scene.set_obstacle(o.id, motion_pose(o.motion, tau))
             # the whole query: FK of every robot (a worker gets all joints each cycle), then the robot's links
             t0 = time.perf_counter()
             for rr in cell.robots:

@@ -9,12 +9,22 @@ from services.common.zenoh_io import DEFAULT_ENDPOINT, add_zenoh_arguments, make
 
 
 def add_arguments(p) -> None:
+    p.add_argument("--cell", metavar="CELL", help="also serve this cell file on cellguard/<cell>/cell (for --cell-from-network)")
     add_zenoh_arguments(p)
 
 
 def run(args) -> int:
     import zenoh
 
+    cell = None
+    if args.cell:
+        from services.common.cell import CellError, load_cell
+
+        try:
+            cell = load_cell(args.cell)
+        except CellError as exc:
+            print(f"error: {exc}", flush=True)
+            return 2
     listen = args.listen or [DEFAULT_ENDPOINT]
     conf = make_config(args.config, args.connect, listen, "router")
     try:
@@ -22,10 +32,17 @@ def run(args) -> int:
     except Exception as exc:
         print(f"error: cannot start router on {', '.join(listen)}: {exc}", flush=True)
         return 1
-    print(f"router listening on {', '.join(listen)}", flush=True)
+    queryable = None
+    if cell is not None:
+        from services.common.cellshare import serve
+
+        queryable = serve(session, cell)
+    print(f"router listening on {', '.join(listen)}" + (f", serving cell {cell.name}" if cell else ""), flush=True)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     stop.wait()
+    if queryable is not None:
+        queryable.undeclare()
     session.close()
     return 0

@@ -28,7 +28,7 @@ def free_port() -> int:
 class Proc:
     """A cellguard process started by a test; its output goes to a log file shown on failure."""
 
-    def __init__(self, args: list[str], log: Path, env=None):
+    def __init__(self, args: list[str], log: Path, env=None, cwd=None):
         self.args = args
         self.log_path = log
         self._log = open(log, "wb")
@@ -37,7 +37,7 @@ class Proc:
         e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
         if env:
             e.update(env)
-        self.p = subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=e, start_new_session=True)
+        self.p = subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=cwd or ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=e, start_new_session=True)
 
     def output(self) -> str:
         if not self._log.closed:
@@ -81,14 +81,15 @@ def spawn(tmp_path, request):
     """spawn(args) starts `cellguard ARGS` as its own process; all are stopped at the end of the test."""
     procs: list[Proc] = []
 
-    def _spawn(args, name=None, env=None) -> Proc:
+    def _spawn(args, name=None, env=None, cwd=None) -> Proc:
         name = name or f"{len(procs)}-{args[0]}"
-        pr = Proc([str(a) for a in args], tmp_path / f"{name}.log", env)
+        pr = Proc([str(a) for a in args], tmp_path / f"{name}.log", env, cwd)
         procs.append(pr)
         return pr
 
     yield _spawn
-    for pr in procs:
+    # services first, the router they talk through last
+    for pr in reversed(procs):
         pr.stop()
     if request.node.rep_call.failed if hasattr(request.node, "rep_call") else False:
         for pr in procs:

@@ -185,3 +185,43 @@ def test_dynamic_obstacle_moving_toward_the_robot(spawn, router, zsession):
         assert all(c.other_velocity[1] == pytest.approx(0.2) for c in toward)
     finally:
         w.close()
+
+
+def test_worker_fetches_the_cell_from_the_network(spawn, tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    spawn(["router", "--listen", endpoint, "--cell", TWO_ARM], name="router-cell").wait_output("serving cell two_arm")
+    cell = load_cell(TWO_ARM)
+    # run from another folder: nothing of cells/ is at hand, everything comes over Zenoh
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    w = spawn(["worker", "two_arm", "--cell-from-network", "--robot", "ur5", "--connect", endpoint], name="networker", cwd=elsewhere,
+              env={"CELLGUARD_CACHE": str(tmp_path / "cache")})
+    w.wait_output("ready")
+    z = zenoh.open(__import__("services.common.zenoh_io", fromlist=["make_config"]).make_config(None, [endpoint], [], "peer"))
+    got = []
+    sub = z.declare_subscriber(keys.distance("two_arm", "ur5", "0of1"), lambda s: got.append(decode(s.payload.to_bytes(), DistanceReport)))
+    try:
+        time.sleep(0.5)
+        for robot, q in (("ur10", cell.robot("ur10").program.waypoints[0].q), ("ur5", cell.robot("ur5").program.waypoints[0].q)):
+            z.put(keys.joints("two_arm", robot), encode(JointState(cell="two_arm", robot=robot, cycle=1, stamp_ns=1, received_ns=1,
+                                                                   positions=tuple(q), velocities=(0.0,) * 6, override=1.0, state="RUN")))
+        end = time.monotonic() + 10
+        while not got and time.monotonic() < end:
+            time.sleep(0.05)
+        assert got, w.output()
+        scene = Scene(cell)
+        assert abs(got[0].distance - scene.exhaustive("ur5").distance) <= 1e-9
+        # the tool meshes came with the bundle into the cache
+        assert sorted(p.name for p in (tmp_path / "cache").rglob("*.stl")) == ["gripper.stl", "welding_torch.stl"]
+    finally:
+        sub.undeclare()
+        z.close()
+
+
+def test_worker_without_a_cell_server_says_why(spawn, router):
+    w = spawn(["worker", "nocell", "--cell-from-network", "--robot", "ur5", "--connect", router], name="nocell")
+    deadline = time.monotonic() + 20
+    while w.alive() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert w.p.returncode == 2
+    assert "no answer on cellguard/nocell/cell" in w.output()

@@ -63,7 +63,7 @@ TREE_DEPTH = 3  # levels of parts below a whole mesh
 LEAF_FACES = 64  # parts are split until they have at most this many triangles
 SPLIT_WAYS = 4  # clusters of the first split
 DEEP_MIN_FACES = 96  # deeper splits only for parts this large ...
-DEEP_CONCAVITY = 2e-3  # m: ... whose hull strays this far from their surface
+DEEP_CONCAVITY = 5e-4  # m: ... whose hull strays this far from their surface
 
 
 def split_mesh(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
@@ -655,23 +655,6 @@ class Scene:
         if lb < 0.0:
             lb = 0.0
         return lb, (norm, p, q)
-
-    @staticmethod
-    def _certify(a: Body, b: Body, lb: float, hull, stats: dict):
-        """The exact pair distance from the hull witness when it provably equals it, else None."""
-        if hull is None:
-            return None
-        norm, p, q = hull
-        if norm - lb > CERT_TOL:
-            return None
-        ea = 0.0 if a.convex else a.surface_distance(p)
-        if ea > SURFACE_TOL:
-            return None
-        eb = 0.0 if b.convex else b.surface_distance(q)
-        if eb > SURFACE_TOL or norm + ea + eb - lb > CERT_TOL:
-            return None
-        stats["certified"] += 1
-        return norm, p, q
 
     def exhaustive(self, rid: str, links=None) -> QueryResult:
         """Reference answer: python-fcl BVH distance over every pair of whole meshes, no pruning."""
