@@ -8,6 +8,7 @@ import sys
 
 # verb -> (module with add_arguments(parser) and run(args) -> int, one-line help)
 VERBS = {
+    "run": ("services.launcher.main", "run every service of a cell on this host and summarise the run"),
     "check": ("services.tools.check", "validate a cell file (--json: print the resolved cell)"),
     "distance": ("services.tools.distance", "exact minimum distances of every robot at given joints"),
     "sim": ("services.controller_sim.main", "robot controller simulator serving the ASCII protocol over TCP"),
@@ -19,6 +20,7 @@ VERBS = {
     "record": ("services.recorder.main", "record every message of a cell to MCAP"),
     "replay": ("services.replay.main", "republish a recorded MCAP trace on Zenoh (or --check it offline)"),
     "monitor": ("services.monitor.main", "live terminal view of a cell, fed only by Zenoh"),
+    "plot": ("services.tools.plot", "PNG figures of distance, d_max and override over time from a trace"),
     "router": ("services.router", "a Zenoh router for the services to meet at"),
 }
 

@@ -28,7 +28,7 @@ def free_port() -> int:
 class Proc:
     """A cellguard process started by a test; its output goes to a log file shown on failure."""
 
-    def __init__(self, args: list[str], log: Path, env=None, cwd=None):
+    def __init__(self, args: list[str], log: Path, env=None, cwd=None, prefix=None):
         self.args = args
         self.log_path = log
         self._log = open(log, "wb")
@@ -37,7 +37,7 @@ class Proc:
         e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
         if env:
             e.update(env)
-        self.p = subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=cwd or ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=e, start_new_session=True)
+        self.p = subprocess.Popen([*(prefix or []), sys.executable, "-m", "services.cli", *args], cwd=cwd or ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=e, start_new_session=True)
 
     def output(self) -> str:
         if not self._log.closed:
@@ -81,9 +81,9 @@ def spawn(tmp_path, request):
     """spawn(args) starts `cellguard ARGS` as its own process; all are stopped at the end of the test."""
     procs: list[Proc] = []
 
-    def _spawn(args, name=None, env=None, cwd=None) -> Proc:
+    def _spawn(args, name=None, env=None, cwd=None, prefix=None) -> Proc:
         name = name or f"{len(procs)}-{args[0]}"
-        pr = Proc([str(a) for a in args], tmp_path / f"{name}.log", env, cwd)
+        pr = Proc([str(a) for a in args], tmp_path / f"{name}.log", env, cwd, prefix)
         procs.append(pr)
         return pr
 

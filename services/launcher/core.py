@@ -1,0 +1,108 @@
+"""The run's pure bookkeeping: fold the messages of a run into live status and the final summary."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.messages import ControllerCommand, JointState, Override, SimTruth
+from services.common.cell import Cell, quat_matrix
+
+
+@dataclass
+class RobotStatus:
+    state: str = "?"
+    override_applied: float | None = None
+    distance: float | None = None
+    decided: float | None = None
+    hold: bool = False
+    holds: int = 0
+    min_override: float = 1.0
+    reason: str = ""
+    run_ns: int | None = None  # controller time it first ran
+    done_ns: int | None = None  # controller time it finished
+
+
+@dataclass
+class RunLog:
+    """Everything the summary needs, folded message by message."""
+
+    cell: Cell
+    robots: dict[str, RobotStatus] = field(default_factory=dict)
+    truth: list = field(default_factory=list)  # (stamp_ns, joints per robot, obstacle poses)
+    latencies_ns: list = field(default_factory=list)
+    cycles: set = field(default_factory=set)
+    first_cycle: int | None = None
+    last_cycle: int | None = None
+
+    def __post_init__(self):
+        self.robots = {r.id: RobotStatus() for r in self.cell.robots}
+
+    def on_joints(self, m: JointState) -> None:
+        r = self.robots.get(m.robot)
+        if r is None:
+            return
+        self.first_cycle = m.cycle if self.first_cycle is None else min(self.first_cycle, m.cycle)
+        self.last_cycle = m.cycle if self.last_cycle is None else max(self.last_cycle, m.cycle)
+        self.cycles.add(m.cycle)
+        r.state, r.override_applied = m.state, m.override
+        if m.state in ("RUN", "STOPPING", "HOLD") and r.run_ns is None and m.state == "RUN":
+            r.run_ns = m.stamp_ns
+        if m.state == "DONE" and r.done_ns is None:
+            r.done_ns = m.stamp_ns
+
+    def on_override(self, m: Override) -> None:
+        r = self.robots.get(m.robot)
+        if r is None:
+            return
+        if m.hold and not r.hold:
+            r.holds += 1
+        r.hold, r.decided, r.distance, r.reason = m.hold, m.value, m.distance, m.reason
+        r.min_override = min(r.min_override, m.value)
+
+    def on_command(self, m: ControllerCommand) -> None:
+        if m.override_cycle >= 0 and m.latency_ns > 0:
+            self.latencies_ns.append(m.latency_ns)
+
+    def on_truth(self, m: SimTruth) -> None:
+        poses = {}
+        for oid, pose in getattr(m, "obstacles", {}).items():
+            poses[oid] = quat_matrix(pose[:3], pose[3:7])
+        self.truth.append((m.stamp_ns, {rid: tuple(q) for rid, q in m.robots.items()}, poses))
+
+    def finished(self) -> bool:
+        return all(r.done_ns is not None for r in self.robots.values())
+
+    def status_line(self) -> str:
+        parts = []
+        for rid, r in self.robots.items():
+            d = "   -   " if r.distance is None else f"{r.distance:6.3f}m"
+            ov = "  -  " if r.decided is None else f"{100 * r.decided:5.1f}%"
+            parts.append(f"{rid}: d {d} ovr {ov} {'HOLD' if r.hold else r.state:8s}")
+        return f"cycle {self.last_cycle if self.last_cycle is not None else '-':>6} | " + " | ".join(parts)
+
+    def summary(self, policy: str, avoidance: bool, true_min: dict[str, float]) -> dict:
+        lat = np.array(self.latencies_ns, dtype=float) / 1e6
+        robots = {}
+        for rid, r in self.robots.items():
+            robots[rid] = {
+                "min_true_distance": _finite(true_min.get(rid)),
+                "min_override": r.min_override if avoidance else 1.0,
+                "holds": r.holds,
+                "finished": r.done_ns is not None,
+                "program_time_s": None if r.done_ns is None or r.run_ns is None else (r.done_ns - r.run_ns) / 1e9,
+            }
+        return {
+            "cell": self.cell.name,
+            "policy": policy,
+            "avoidance": avoidance,
+            "cycles": len(self.cycles),
+            "latency_ms": {"p50": float(np.percentile(lat, 50)) if len(lat) else None, "p99": float(np.percentile(lat, 99)) if len(lat) else None},
+            "robots": robots,
+        }
+
+
+def _finite(x):
+    return None if x is None or not math.isfinite(x) else float(x)

@@ -1,0 +1,246 @@
+"""`cellguard run [CELL]`: start every service of a cell on this host, show progress, stop cleanly, summarise."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from services.common.zenoh_io import DEFAULT_ENDPOINT
+
+DEFAULT_CELL = Path(__file__).resolve().parent.parent.parent / "cells" / "two_arm.yaml"
+READY_TIMEOUT_S = 60.0
+STOP_TIMEOUT_S = 10.0
+
+
+def add_arguments(p) -> None:
+    p.add_argument("cell", nargs="?", default=str(DEFAULT_CELL), metavar="CELL", help="cell file (default: cells/two_arm.yaml)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: when every program has finished)")
+    p.add_argument("--no-avoidance", action="store_true", help="run the programs at full speed: distances are measured, never acted on")
+    p.add_argument("--policy", choices=("constant", "adaptive", "adaptive_paper"), help="override policy (default: the cell's)")
+    p.add_argument("--law", choices=("rate_independent", "paper", "linear"), help="override law (default: the cell's)")
+    p.add_argument("--record", metavar="FILE.mcap", help="record every message to MCAP")
+    p.add_argument("--listen", default=DEFAULT_ENDPOINT, metavar="ENDPOINT",
+                   help=f"Zenoh endpoint the run listens on, for any subscriber to watch (default {DEFAULT_ENDPOINT})")
+    p.add_argument("--logs", metavar="DIR", help="keep every process's output in DIR (default: a temporary folder, removed)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up if the programs have not finished after S seconds")
+
+
+class Child:
+    def __init__(self, name: str, args: list[str], logdir: Path, ready: str):
+        self.name, self.args, self.ready_text = name, args, ready
+        self.log_path = logdir / f"{name}.log"
+        self._log = open(self.log_path, "wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.p = subprocess.Popen([sys.executable, "-m", "services.cli", *args], stdout=self._log, stderr=subprocess.STDOUT, env=env,
+                                  start_new_session=True)
+
+    def output(self) -> str:
+        self._log.flush()
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def is_ready(self) -> bool:
+        return self.ready_text in self.output()
+
+    def failed(self) -> int | None:
+        return self.p.poll()
+
+    def stop(self) -> None:
+        if self.p.poll() is None:
+            try:
+                os.killpg(self.p.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+
+    def reap(self, deadline: float) -> None:
+        try:
+            self.p.wait(max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            os.killpg(self.p.pid, signal.SIGKILL)
+            self.p.wait(5)
+        self._log.close()
+
+
+class RunFailed(RuntimeError):
+    pass
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run(args) -> int:
+    from services.common.cell import CellError, load_cell
+
+    try:
+        cell = load_cell(args.cell)
+    except CellError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.duration is not None and not args.duration > 0:
+        print("error: --duration must be > 0", file=sys.stderr)
+        return 2
+    logdir = Path(args.logs) if args.logs else Path(tempfile.mkdtemp(prefix="cellguard-run-"))
+    logdir.mkdir(parents=True, exist_ok=True)
+    out = sys.stderr if args.json else sys.stdout
+    try:
+        summary = _run(cell, args, logdir, out)
+    except RunFailed as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        print(f"logs of every process: {logdir}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print_summary(summary, out)
+    if not args.logs:
+        for f in logdir.iterdir():
+            f.unlink()
+        logdir.rmdir()
+    return 0
+
+
+def _run(cell, args, logdir: Path, out) -> dict:
+    import zenoh
+
+    from protocol import keys
+    from protocol.errors import ProtocolError
+    from protocol.messages import ControllerCommand, JointState, Override, SimTruth, decode
+    from services.common.cellshare import serve
+    from services.common.zenoh_io import Inbox, make_config
+    from services.launcher.core import RunLog
+    from services.launcher.truth import true_min_distances
+
+    policy = args.policy or cell.policy.kind
+    avoidance = not args.no_avoidance
+    try:
+        session = zenoh.open(make_config(None, [], [args.listen], "router"))
+    except Exception as exc:
+        raise RunFailed(f"cannot listen on {args.listen}: {exc} (is another run using it? pick one with --listen)") from None
+    children: list[Child] = []
+    stop_requested = []
+    old = {s: signal.signal(s, lambda *_: stop_requested.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
+    log = RunLog(cell)
+    queryable = serve(session, cell)
+    inbox = Inbox(session)
+    J, O, C, T = range(4)
+    inbox.subscribe(keys.all_joints(cell.name), J)
+    inbox.subscribe(keys.all_overrides(cell.name), O)
+    inbox.subscribe(keys.all_commands(cell.name), C)
+    inbox.subscribe(keys.sim_truth(cell.name), T)
+    types = {J: (JointState, log.on_joints), O: (Override, log.on_override), C: (ControllerCommand, log.on_command), T: (SimTruth, log.on_truth)}
+    z = ["--connect", args.listen]
+    cellfile = str(Path(cell.path))
+
+    def start(name, argv, ready):
+        ch = Child(name, argv, logdir, ready)
+        children.append(ch)
+        return ch
+
+    def wait_ready(group):
+        end = time.monotonic() + READY_TIMEOUT_S
+        while True:
+            pending = [c for c in group if not c.is_ready()]
+            if not pending:
+                return
+            for c in pending:
+                if c.failed() is not None:
+                    raise RunFailed(f"{c.name} exited with status {c.p.returncode} before it was ready: {_tail(c.output())}")
+            if time.monotonic() > end or stop_requested:
+                raise RunFailed(f"{', '.join(c.name for c in pending)} not ready within {READY_TIMEOUT_S:g} s")
+            time.sleep(0.05)
+
+    try:
+        group = []
+        if args.record:
+            group.append(start("recorder", ["record", cellfile, "-o", args.record, *z], "recorder ready"))
+        for r in cell.robots:
+            n = cell.shards(r.id).count
+            for k in range(n):
+                group.append(start(f"worker-{r.id}-{k}of{n}", ["worker", cellfile, "--robot", r.id, "--shard", f"{k}/{n}", *z], "ready"))
+        group.append(start("aggregator", ["aggregator", cellfile, *z], "aggregator ready"))
+        dec = ["decider", cellfile, "--policy", policy if avoidance else "off", *z]
+        if args.law:
+            dec += ["--law", args.law]
+        group.append(start("decider", dec, "decider ready"))
+        wait_ready(group)
+        port = free_port()
+        sim = start("sim", ["sim", cellfile, "--port", str(port), "--truth", "--start", "hold", *z], "sim listening")
+        wait_ready([sim])
+        gw = start("gateway", ["gateway", cellfile, "--controller", f"127.0.0.1:{port}", *z], "gateway connected")
+        wait_ready([gw])
+        t0 = time.monotonic()
+        last_line = 0.0
+        interactive = out.isatty()
+        while True:
+            item = inbox.get(0.05)
+            while item is not None:
+                tag, sample = item
+                cls, fold = types[tag]
+                try:
+                    fold(decode(sample.payload.to_bytes(), cls))
+                except ProtocolError:
+                    pass
+                item = inbox.get_nowait()
+            now = time.monotonic()
+            for c in children:
+                if c.failed() is not None:
+                    raise RunFailed(f"{c.name} exited with status {c.p.returncode}: {_tail(c.output())}")
+            if now - last_line >= 0.5:
+                last_line = now
+                line = f"[{now - t0:6.2f} s] {log.status_line()}"
+                print(("\r" + line) if interactive else line, end="" if interactive else "\n", file=out, flush=True)
+            if stop_requested:
+                print("\nstopping (interrupted)", file=out, flush=True)
+                break
+            if log.finished():
+                break
+            if args.duration is not None and now - t0 >= args.duration:
+                break
+            if now - t0 > args.timeout:
+                raise RunFailed(f"programs not finished after {args.timeout:g} s (see --timeout); last: {log.status_line()}")
+        if interactive:
+            print(file=out)
+    finally:
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        # the controller side first, so nothing moves without its guard, then the rest
+        for c in reversed(children):
+            c.stop()
+        for c in reversed(children):
+            c.reap(deadline)
+        inbox.close()
+        queryable.undeclare()
+        session.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    print(f"computing the true minimum distance over {len(log.truth)} simulator ticks ...", file=out, flush=True)
+    true_min, _ = true_min_distances(cell, log.truth)
+    return log.summary(policy, avoidance, true_min)
+
+
+def _tail(text: str, n: int = 6) -> str:
+    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    return " | ".join(lines[-n:]) if lines else "(no output)"
+
+
+def _print_summary(s: dict, out) -> None:
+    print(f"cell {s['cell']}, policy {s['policy']}, avoidance {'on' if s['avoidance'] else 'off'}, {s['cycles']} cycles", file=out)
+    lat = s["latency_ms"]
+    if lat["p50"] is not None:
+        print(f"loop latency (joints received -> override sent): p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms", file=out)
+    for rid, r in s["robots"].items():
+        d = "n/a" if r["min_true_distance"] is None else f"{r['min_true_distance']:.4f} m"
+        t = "not finished" if not r["finished"] else f"finished in {r['program_time_s']:.2f} s"
+        print(f"  {rid}: true min distance {d}, min override {100 * r['min_override']:.1f} %, holds {r['holds']}, {t}", file=out)

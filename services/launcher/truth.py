@@ -1,0 +1,91 @@
+"""The true minimum distance over every simulator tick, exactly, without computing every tick.
+
+Between two configurations no point of a robot moves farther than sum_i |dq_i| * R_i, where
+R_i bounds the distance of any point downstream of joint i from that joint (chain lengths
+plus mesh radii). So a tick whose last exact distance minus the displacement since cannot go
+below the running minimum is skipped; every other tick is computed with the exact engine.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from services.common.cell import Cell
+from services.common.engine import Scene
+
+
+def reach_bounds(scene: Scene, rid: str) -> np.ndarray:
+    """R_i per actuated joint: an upper bound on |p - o_i| for every point p moved by joint i."""
+    model = scene.models[rid]
+    chain = model._chain  # noqa: SLF001 (the kinematic tree is the model's own data)
+    radius = {ln: float(np.max(np.linalg.norm(scene.whole[f"{rid}:{ln}"].mesh.vertices, axis=1))) for ln in model.links}
+    children: dict[str, list] = {}
+    for j in chain:
+        children.setdefault(j.parent, []).append(j)
+
+    def farthest(link: str) -> float:
+        """Longest reach from the frame of ``link`` to any point of it or its descendants."""
+        best = radius.get(link, 0.0)
+        if model.spec.tool and link == model.spec.tool.link:
+            best = max(best, float(np.linalg.norm(model.spec.tool.pose[:3, 3])) + radius.get("tool", 0.0))
+        for j in children.get(link, []):
+            best = max(best, float(np.linalg.norm(j.origin[:3, 3])) + farthest(j.child))
+        return best
+
+    R = np.zeros(len(model.joint_names))
+    for j in chain:
+        if j.index >= 0:
+            reach = farthest(j.child) if j.kind == "revolute" else 1.0
+            R[j.index] += abs(j.multiplier) * reach  # mimic joints add to their source joint
+    return R
+
+
+def true_min_distances(cell: Cell, ticks: list[tuple[int, dict[str, tuple[float, ...]], dict[str, np.ndarray]]],
+                       scene: Scene | None = None) -> tuple[dict[str, float], int]:
+    """Per robot, the exact minimum over every tick of (stamp_ns, joints per robot, 4x4 pose per dynamic obstacle).
+
+    Returns (minimum per robot, number of ticks computed exactly).
+    """
+    scene = scene or Scene(cell)
+    R = {r.id: reach_bounds(scene, r.id) for r in cell.robots}
+    obstacle_r = {o.id: float(np.max(np.linalg.norm(scene.whole[f"obstacle:{o.id}"].mesh.vertices, axis=1))) for o in cell.obstacles}
+    best = {r.id: math.inf for r in cell.robots}
+    last_d = {r.id: None for r in cell.robots}
+    moved = {r.id: 0.0 for r in cell.robots}
+    computed = 0
+    prev = None
+    for stamp, joints, poses in ticks:
+        if prev is not None:
+            _, pj, pp = prev
+            disp = {rid: float(np.abs(np.subtract(joints[rid], pj[rid])) @ R[rid]) for rid in joints if rid in pj}
+            odisp = 0.0
+            for oid, T in poses.items():
+                if oid in pp:
+                    P = pp[oid]
+                    dtheta = _angle(P[:3, :3].T @ T[:3, :3])
+                    odisp = max(odisp, float(np.linalg.norm(T[:3, 3] - P[:3, 3])) + dtheta * obstacle_r[oid])
+            for rid in moved:
+                # any pair involving this robot closes by at most its own and the fastest other's displacement
+                others = max([disp.get(o, math.inf) for o in disp if o != rid] + [odisp, 0.0])
+                moved[rid] += disp.get(rid, math.inf) + others
+        # once a robot's minimum is 0 (contact) nothing can lower it
+        todo = [rid for rid in best if best[rid] > 0.0 and (last_d[rid] is None or last_d[rid] - moved[rid] <= best[rid])]
+        if todo:
+            for rid, q in joints.items():
+                scene.set_robot(rid, q)
+            for oid, T in poses.items():
+                scene.set_obstacle(oid, T)
+            for rid in todo:
+                d = scene.query(rid).distance
+                computed += 1
+                last_d[rid], moved[rid] = d, 0.0
+                best[rid] = min(best[rid], d)
+        prev = (stamp, joints, poses)
+    return best, computed
+
+
+def _angle(R: np.ndarray) -> float:
+    c = (float(np.trace(R)) - 1.0) / 2.0
+    return math.acos(max(-1.0, min(1.0, c)))

@@ -1,0 +1,100 @@
+"""`cellguard plot TRACE [-o DIR]`: per robot, distance with d_max and the override over time, as PNG (the paper's Figs. 8-12)."""
+
+from __future__ import annotations
+
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+
+def add_arguments(p) -> None:
+    p.add_argument("trace", metavar="TRACE.mcap", help="a trace written by `cellguard record` or `cellguard run --record`")
+    p.add_argument("-o", "--output", default=".", metavar="DIR", help="folder for the PNG files (default: here)")
+
+
+def series(path: str) -> dict:
+    """{robot: {"closest": [(t, distance)], "override": [(t, value, d_max, d_min, hold)], "applied": [(t, override)]}} from a trace."""
+    from protocol import keys
+    from protocol.errors import ProtocolError
+    from protocol.messages import Closest, JointState, Override, decode
+    from services.recorder.core import read_messages
+
+    out: dict = defaultdict(lambda: {"closest": [], "override": [], "applied": []})
+    cell = None
+    for topic, log_ns, data in read_messages(path):
+        try:
+            k = keys.parse(topic)
+        except ProtocolError:
+            continue
+        cell = cell or k.cell
+        try:
+            if k.kind == "closest":
+                m = decode(data, Closest)
+                out[m.robot]["closest"].append((m.stamp_ns, m.distance))
+            elif k.kind == "override":
+                m = decode(data, Override)
+                out[m.robot]["override"].append((m.stamp_ns, m.value, m.d_max, m.d_min, m.hold))
+            elif k.kind == "joints":
+                m = decode(data, JointState)
+                out[m.robot]["applied"].append((m.stamp_ns, m.override))
+        except ProtocolError:
+            continue
+    return {"cell": cell, "robots": dict(out)}
+
+
+def plot(path: str, folder: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = series(path)
+    robots = data["robots"]
+    if not robots:
+        raise ValueError(f"{path}: no closest, override or joints messages to plot")
+    t0 = min(s[0][0] for r in robots.values() for s in r.values() if s)
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    files = []
+    for rid, r in sorted(robots.items()):
+        fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(9, 6))
+        if r["closest"]:
+            t, d = zip(*r["closest"])
+            ax1.plot([(x - t0) / 1e9 for x in t], d, label="minimum distance", color="tab:blue")
+        if r["override"]:
+            t, v, dmax, dmin, hold = zip(*r["override"])
+            ts = [(x - t0) / 1e9 for x in t]
+            ax1.plot(ts, dmax, label="d_max", color="tab:red", linestyle="--")
+            ax1.plot(ts, dmin, label="d_min", color="tab:gray", linestyle=":")
+            ax2.plot(ts, [100 * x for x in v], label="decided override", color="tab:green")
+        if r["applied"]:
+            t, a = zip(*r["applied"])
+            ax2.plot([(x - t0) / 1e9 for x in t], [100 * x for x in a], label="applied by the controller", color="tab:orange", alpha=0.7)
+        ax1.set_ylabel("distance [m]")
+        ax1.set_title(f"{data['cell']}: {rid}")
+        ax1.legend(loc="upper right")
+        ax1.grid(True, alpha=0.3)
+        ax2.set_ylabel("speed override [%]")
+        ax2.set_xlabel("time [s]")
+        ax2.set_ylim(-5, 105)
+        ax2.legend(loc="lower right")
+        ax2.grid(True, alpha=0.3)
+        fig.tight_layout()
+        f = str(Path(folder) / f"{data['cell']}_{rid}.png")
+        fig.savefig(f, dpi=100)
+        plt.close(fig)
+        files.append(f)
+    return files
+
+
+def run(args) -> int:
+    if not Path(args.trace).is_file():
+        print(f"error: {args.trace}: no such trace file", file=sys.stderr)
+        return 2
+    try:
+        files = plot(args.trace, args.output)
+    except Exception as exc:  # a trace that is not MCAP or holds nothing to plot
+        print(f"error: {args.trace}: {exc}", file=sys.stderr)
+        return 2
+    for f in files:
+        print(f)
+    return 0
