@@ -44,6 +44,14 @@ def override(cell: str, robot: str) -> str:
     return f"{prefix(cell)}/robot/{check_id('robot', robot)}/override"
 
 
+def resume(cell: str, robot: str) -> str:
+    return f"{prefix(cell)}/robot/{check_id('robot', robot)}/resume"
+
+
+def all_resume(cell: str) -> str:
+    return f"{prefix(cell)}/robot/*/resume"
+
+
 def command(cell: str, robot: str) -> str:
     return f"{prefix(cell)}/robot/{check_id('robot', robot)}/command"
 
@@ -54,6 +62,11 @@ def obstacle_pose(cell: str, obstacle: str) -> str:
 
 def sim_truth(cell: str) -> str:
     return f"{prefix(cell)}/sim/truth"
+
+
+def viz_closest(cell: str) -> str:
+    """Recording-only topic: a 3D view (foxglove.SceneUpdate) of each robot's closest-point segment."""
+    return f"{prefix(cell)}/viz/closest"
 
 
 def alive(cell: str, service: str, instance: str) -> str:
@@ -106,7 +119,7 @@ class Key:
     instance: str | None = None
 
 
-KINDS = ("joints", "distance", "closest", "override", "command", "obstacle_pose", "sim_truth", "alive", "cell")
+KINDS = ("joints", "distance", "closest", "override", "command", "resume", "obstacle_pose", "sim_truth", "alive", "cell")
 
 
 def parse(key: str) -> Key:
@@ -128,6 +141,8 @@ def parse(key: str) -> Key:
                 return Key(cell, "closest", robot=check_id("robot", robot))
             case ["robot", robot, "override"]:
                 return Key(cell, "override", robot=check_id("robot", robot))
+            case ["robot", robot, "resume"]:
+                return Key(cell, "resume", robot=check_id("robot", robot))
             case ["robot", robot, "command"]:
                 return Key(cell, "command", robot=check_id("robot", robot))
             case ["obstacle", obstacle, "pose"]:
@@ -156,6 +171,8 @@ def build(k: Key) -> str:
             return override(k.cell, k.robot)
         case "command":
             return command(k.cell, k.robot)
+        case "resume":
+            return resume(k.cell, k.robot)
         case "obstacle_pose":
             return obstacle_pose(k.cell, k.obstacle)
         case "sim_truth":

@@ -11,7 +11,7 @@ from protocol.errors import ProtocolError
 
 # SCHEMA_VERSION history:
 #   1 - first contract (JointState, ObstaclePose, DistanceReport, Closest, Override,
-#       ControllerCommand, SimTruth).
+#       ControllerCommand, Resume, SimTruth).
 SCHEMA_VERSION = 1
 
 # The same name is used as the Zenoh encoding and the MCAP message encoding.
@@ -109,7 +109,7 @@ class Override(Message, frozen=True, kw_only=True):
     stamp_ns: Ns
     value: Fraction
     hold: bool
-    policy: str  # "constant" | "adaptive"
+    policy: str  # "constant" | "adaptive" | "adaptive_paper" | "off"
     law: str
     distance: Distance
     d_min: Distance
@@ -134,6 +134,14 @@ class ControllerCommand(Message, frozen=True, kw_only=True):
     rejected: Annotated[int, msgspec.Meta(ge=0)] = 0  # overrides refused so far (out of range, stale, malformed)
 
 
+class Resume(Message, frozen=True, kw_only=True):
+    """An operator's request to release a robot's latched HOLD."""
+
+    robot: str
+    stamp_ns: Ns  # when it was asked; with source, identifies one request across resends
+    source: str  # who asked, e.g. "cellguard-resume@host-1234"
+
+
 class SimTruth(Message, frozen=True, kw_only=True):
     """Ground-truth joints of every robot at the simulator's own tick."""
 
@@ -143,7 +151,7 @@ class SimTruth(Message, frozen=True, kw_only=True):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.__name__: cls for cls in (JointState, ObstaclePose, DistanceReport, Closest, Override, ControllerCommand, SimTruth)
+    cls.__name__: cls for cls in (JointState, ObstaclePose, DistanceReport, Closest, Override, ControllerCommand, Resume, SimTruth)
 }
 
 # Key kind (protocol.keys.Key.kind) -> message type carried on it.
@@ -154,6 +162,7 @@ TYPE_OF_KIND: dict[str, type[Message]] = {
     "closest": Closest,
     "override": Override,
     "command": ControllerCommand,
+    "resume": Resume,
     "sim_truth": SimTruth,
 }
 

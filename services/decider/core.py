@@ -1,0 +1,389 @@
+"""The decider's pure step: each robot's Closest (per cycle) -> Override, by policy (1)/(2) of the paper; time is an argument."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from protocol.messages import Closest, Override
+from services.common.cell import Cell, PolicySpec
+from protocol.messages import Resume
+
+POLICIES = ("constant", "adaptive", "adaptive_paper")
+LAWS = ("rate_independent", "paper", "linear")
+APPROACH = ("own", "relative")
+
+RESTART_VALUE = 0.1  # a released HOLD, and a decider that has just started, begin here and recover
+RECOVERY_FLOOR = 0.01  # multiplicative recovery starts from at least this, else ~0 would take forever
+DEADBAND = 0.001  # m/s: closing speeds up to this count as not approaching (noise, rounding)
+LINEAR_RATE = 1.0  # linear law: the override rises by at most this much per second
+MIN_DEADLINE_CYCLES = 2  # a deadline shorter than this many gateway cycles would hold every cycle
+_TINY_SEPARATION = 1e-9  # m: witness points this close give no direction
+_MIN_MEASURED = 1e-3  # adaptive_paper: |accel| (m/s^2) or |jerk| (m/s^3) below this is "not measured"
+_RESUME_MEMORY = 64  # resume requests remembered, so a resent request releases once
+
+_NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """A snapshot of one robot's decision state (for tests, monitors and replay checks)."""
+
+    robot: str
+    value: float
+    hold: bool
+    hold_kind: str | None  # None | "distance" (the d <= d_min latch) | "fault" (bad or missing data)
+    reason: str
+    cycle: int
+    distance: float
+    d_max: float
+    approaching: bool
+
+
+@dataclass
+class _Robot:
+    id: str
+    brake_decel: float
+    brake_jerk: float
+    value: float
+    hold_kind: str | None = None
+    reason: str = "deadline"
+    cycle: int = 0  # newest cycle seen
+    stamp_ns: int | None = None  # joint-state stamp of the newest Closest seen
+    arrival_ns: int | None = None  # decider time it arrived
+    last_out_ns: int | None = None
+    overdue: bool = False
+    data_ok: bool = False  # the newest Closest was complete, finite and fresh
+    distance: float = 0.0
+    d_max: float = 0.0
+    approaching: bool = False
+    warning_ratio: float | None = None  # eq. (1)'s factor of the previous sample, when it reduced
+
+
+def separation_speeds(msg: Closest) -> tuple[float | None, float]:
+    """(own, relative) closing speeds in m/s, positive when closing.
+
+    own: this robot's witness-point velocity along the unit separation (other_point - point), or None
+    when the points coincide; relative: Closest.approach_speed (both objects' motion).
+    """
+    sx = msg.other_point[0] - msg.point[0]
+    sy = msg.other_point[1] - msg.point[1]
+    sz = msg.other_point[2] - msg.point[2]
+    n = math.sqrt(sx * sx + sy * sy + sz * sz)
+    own = None
+    if n > _TINY_SEPARATION:
+        vx, vy, vz = msg.point_velocity
+        own = (vx * sx + vy * sy + vz * sz) / n
+    return own, msg.approach_speed
+
+
+def is_approaching(msg: Closest, mode: str = "own", deadband: float = DEADBAND) -> bool:
+    """Whether the robot's own motion closes the gap (mode "own", the paper's check) or the gap closes at all ("relative").
+
+    "own" is the default: the override scales only this robot's motion, so slowing it helps only when
+    its own link moves toward the other object. A robot whose link recedes while the other robot (or a
+    moving obstacle) comes at it is not slowed, which would only lengthen the encounter and can leave
+    two robots holding each other forever; the other robot's own Closest slows that one.
+    With coincident witness points (no direction) it falls back to the relative speed, or any own motion.
+    """
+    own, relative = separation_speeds(msg)
+    if mode == "relative":
+        return relative > deadband
+    if own is None:
+        vx, vy, vz = msg.point_velocity
+        return relative > deadband or math.sqrt(vx * vx + vy * vy + vz * vz) > deadband
+    return own > deadband
+
+
+def braking_d_max(v: float, a: float, j: float, reaction_time: float, cushion: float, d_bar: float, d_cap: float) -> float:
+    """Policy 2 with the jerk-limited braking distance: clamp(v^2/(2a) + v*a/(2j) + v*T_r + C, d_bar, d_cap)."""
+    d = v * v / (2.0 * a) + v * a / (2.0 * j) + v * reaction_time + cushion
+    return min(max(d, d_bar), d_cap)
+
+
+def paper_d_max(v: float, a: float, j: float, d_bar: float, d_cap: float) -> float:
+    """Policy 2 as printed in the paper (reproduction only: v/(2a) is in seconds): clamp(v/(2a) + v*a/(2j), d_bar, d_cap)."""
+    d = v / (2.0 * a) + v * a / (2.0 * j)
+    return min(max(d, d_bar), d_cap)
+
+
+def zone_ratio(d: float, d_min: float, d_max: float) -> float:
+    """(d - d_min) / (d_max - d_min), clamped to [0, 1]: the factor of equation (1)."""
+    return min(max((d - d_min) / (d_max - d_min), 0.0), 1.0)
+
+
+def _finite_closest(msg: Closest) -> bool:
+    nums = (msg.distance, msg.approach_speed, msg.link_speed, msg.link_accel, msg.link_jerk,
+            *msg.point, *msg.other_point, *msg.point_velocity, *msg.other_velocity)
+    return all(math.isfinite(x) for x in nums)
+
+
+class Decider:
+    """Per-robot speed override decisions for one cell.
+
+    Per Closest: d <= d_min -> HOLD (latched); d_min < d < d_max and approaching -> the override is
+    multiplied by r = (d - d_min)/(d_max - d_min) (law "paper": once per message; "rate_independent":
+    r^(dt/t_ref), dt from the joint stamps; "linear": override = r, rising at most linear_rate/s);
+    otherwise (receding, or clear of the zone) it recovers by recovery (^(dt/t_ref)) up to 1.
+    A latched HOLD is released, to restart_value, when d > d_min + hysteresis and not approaching
+    (if policy.auto_resume; else only by resume()). Incomplete, stale or missing input -> HOLD
+    ("incomplete" / "stale" / "deadline"), released by the next good input on the same condition.
+
+    Determinism: no clock, no randomness; robots are kept in cell order and every float comes from the
+    same operations on the same inputs, so the same sequence of calls gives bit-identical Overrides.
+    ``tick`` changes state only when it returns an Override, so a replay that builds the Decider with the
+    same options and ``start_ns`` (any time at or before the recording's first deadline output minus one
+    deadline), then calls ``on_closest`` at each recorded Override's stamp_ns (it is the now it ran at),
+    ``tick`` at each recorded "deadline" Override's stamp and ``on_resume`` at each Resume's, reproduces it.
+
+    :param cell: the loaded cell (robots, braking, rate and policy parameters).
+    :param policy: "constant" | "adaptive" | "adaptive_paper"; None: the cell's policy.kind.
+    :param law: "rate_independent" | "paper" | "linear"; None: the cell's policy.law.
+    :param approach: "own" (default) or "relative", see is_approaching.
+    :param deadband: m/s of closing speed that still counts as not approaching.
+    :param deadline_s: no Closest for a robot for longer than this -> HOLD "deadline"; None: the
+        cell's policy.deadline_s, raised to at least MIN_DEADLINE_CYCLES gateway cycles.
+    :param max_age_s: a Closest whose joint stamp is older than this at arrival -> HOLD "stale";
+        None: the cell's max_pose_age_s; 0 disables (a controller clock not synchronised to the decider's).
+    :param start_ns: when the decider began listening; a robot never heard from is held one deadline
+        after it. None: the first now_ns given to any method.
+    :param start_value: override before the first Closest (default RESTART_VALUE).
+    """
+
+    def __init__(self, cell: Cell, policy: str | None = None, law: str | None = None, *, approach: str = "own",
+                 deadband: float = DEADBAND, deadline_s: float | None = None, max_age_s: float | None = None,
+                 start_ns: int | None = None, restart_value: float = RESTART_VALUE,
+                 start_value: float | None = None, linear_rate: float = LINEAR_RATE):
+        self.cell = cell
+        self.spec: PolicySpec = cell.policy
+        self.policy = policy or cell.policy.kind
+        self.law = law or cell.policy.law
+        if self.policy not in POLICIES:
+            raise ValueError(f"unknown policy {self.policy!r} (expected one of {', '.join(POLICIES)})")
+        if self.law not in LAWS:
+            raise ValueError(f"unknown law {self.law!r} (expected one of {', '.join(LAWS)})")
+        if approach not in APPROACH:
+            raise ValueError(f"unknown approach mode {approach!r} (expected one of {', '.join(APPROACH)})")
+        for name, v, lo, hi in (("deadband", deadband, 0.0, math.inf), ("restart_value", restart_value, 1e-6, 1.0),
+                                ("linear_rate", linear_rate, 1e-9, math.inf)):
+            if not (lo <= v <= hi) or not math.isfinite(v):
+                raise ValueError(f"{name} {v} outside [{lo}, {hi}]")
+        self.approach = approach
+        self.deadband = float(deadband)
+        self.restart_value = float(restart_value)
+        self.linear_rate = float(linear_rate)
+        self.period_s = 1.0 / cell.rate_hz
+        dl = cell.policy.deadline_s if deadline_s is None else deadline_s
+        if not (dl > 0 and math.isfinite(dl)):
+            raise ValueError(f"deadline {dl} s must be > 0")
+        if deadline_s is None:
+            dl = max(dl, MIN_DEADLINE_CYCLES * self.period_s)
+        self.deadline_s = dl
+        self.deadline_ns = int(round(dl * _NS))
+        age = cell.max_pose_age_s if max_age_s is None else max_age_s
+        if not (age >= 0 and math.isfinite(age)):
+            raise ValueError(f"max age {age} s must be >= 0")
+        self.max_age_s = age
+        self.max_age_ns = int(round(age * _NS))
+        v0 = self.restart_value if start_value is None else min(max(float(start_value), 0.0), 1.0)
+        self._robots = {r.id: _Robot(r.id, r.brake_decel, r.brake_jerk, v0, d_max=self.spec.d_max) for r in cell.robots}
+        self.start_ns = start_ns
+        self._resumes: deque[tuple[str, str, int]] = deque(maxlen=_RESUME_MEMORY)
+
+    # --- public steps ------------------------------------------------------------
+
+    @property
+    def robots(self) -> tuple[str, ...]:
+        return tuple(self._robots)
+
+    def state(self, robot: str) -> RobotState:
+        r = self._robot(robot)
+        return RobotState(r.id, r.value, r.hold_kind is not None, r.hold_kind, r.reason, r.cycle, r.distance, r.d_max, r.approaching)
+
+    def on_closest(self, msg: Closest, now_ns: int) -> list[Override]:
+        """One Closest arrived at decider time now_ns: the robot's Override. Raises ValueError for another cell or an unknown robot."""
+        if msg.cell != self.cell.name:
+            raise ValueError(f"Closest for cell {msg.cell!r}, this decider serves {self.cell.name!r}")
+        r = self._robot(msg.robot)
+        self._begin(now_ns)
+        newer = r.arrival_ns is None or msg.cycle > r.cycle or (r.stamp_ns is not None and msg.stamp_ns > r.stamp_ns)
+        if not newer:
+            # Out of order or repeated: HOLD, on the newest cycle so the gateway does not drop it as stale.
+            r.data_ok = False
+            return [self._fault(r, "stale", now_ns)]
+        r.cycle, r.arrival_ns, r.overdue = msg.cycle, now_ns, False
+        if not msg.complete or not _finite_closest(msg):
+            # Its stamp may be a placeholder (0 when the joints are missing): dt keeps the last good one.
+            r.data_ok = False
+            if math.isfinite(msg.distance):
+                r.distance = max(float(msg.distance), 0.0)
+            return [self._fault(r, "incomplete", now_ns)]
+        if r.stamp_ns is None or msg.stamp_ns < r.stamp_ns:
+            dt = self.period_s  # first sample, or the controller clock went back: assume one nominal cycle
+        else:
+            dt = (msg.stamp_ns - r.stamp_ns) / _NS
+        r.stamp_ns = msg.stamp_ns
+        if self.max_age_ns and now_ns - msg.stamp_ns > self.max_age_ns:
+            r.data_ok = False
+            r.distance = max(float(msg.distance), 0.0)
+            return [self._fault(r, "stale", now_ns)]
+        r.data_ok = True
+        d = msg.distance
+        d_min = self.spec.d_min
+        d_max = self.d_max_for(msg)
+        approaching = is_approaching(msg, self.approach, self.deadband)
+        r.distance, r.d_max, r.approaching = max(float(d), 0.0), float(d_max), approaching
+        zone = "receding" if d < d_max else "clear"
+
+        if r.hold_kind is not None:
+            r.warning_ratio = None
+            if d <= d_min:
+                r.hold_kind = "distance"
+            else:
+                clear_of_min = d > d_min + self.spec.hysteresis
+                if r.hold_kind == "distance":
+                    release = self.spec.auto_resume and clear_of_min and not approaching
+                else:
+                    # A HOLD for bad or missing data ends with good data, like the d_min latch with
+                    # auto-resume; outside the warning zone approaching does not matter (eq. (1) keeps it).
+                    release = clear_of_min and (not approaching or d >= d_max)
+                if release:
+                    r.hold_kind = None
+                    r.value = self.restart_value
+                    return [self._emit(r, zone, now_ns)]
+            r.value = 0.0
+            return [self._emit(r, "hold", now_ns)]
+
+        if d <= d_min:
+            r.hold_kind = "distance"
+            r.value = 0.0
+            r.warning_ratio = None
+            return [self._emit(r, "hold", now_ns)]
+        if approaching and d < d_max:
+            ratio = zone_ratio(d, d_min, d_max)
+            r.value = self._reduce(r.value, ratio, dt, r.warning_ratio)
+            r.warning_ratio = ratio
+            return [self._emit(r, "warning", now_ns)]
+        # Receding inside the zone, or clear of it: recover. Eq. (1) keeps vo at d >= d_max, but an
+        # override lowered earlier must come back once clear (the paper's Fig. 8 saturates to 100 %
+        # there), and with policy 2 d_max shrinks when the link slows, leaving d >= d_max.
+        r.value = self._recover(r.value, dt, r.warning_ratio)
+        r.warning_ratio = None
+        return [self._emit(r, zone, now_ns)]
+
+    def tick(self, now_ns: int) -> list[Override]:
+        """Deadline checks at decider time now_ns: a HOLD "deadline" for every robot silent for longer than the deadline, repeated once per deadline."""
+        self._begin(now_ns)
+        out = []
+        for r in self._robots.values():
+            since = r.arrival_ns if r.arrival_ns is not None else self.start_ns
+            if now_ns - since <= self.deadline_ns:
+                continue
+            if r.overdue and r.last_out_ns is not None and now_ns - r.last_out_ns < self.deadline_ns:
+                continue
+            r.overdue = True
+            r.data_ok = False
+            out.append(self._fault(r, "deadline", now_ns))
+        return out
+
+    def resume(self, robot: str, now_ns: int) -> list[Override]:
+        """An operator's resume: releases a HOLD (to RESTART_VALUE, reason "command") when the robot's
+        latest data is good and d > d_min; a refused resume returns the standing HOLD; [] when not held."""
+        r = self._robot(robot)
+        self._begin(now_ns)
+        if r.hold_kind is None:
+            return []
+        fresh = r.arrival_ns is not None and now_ns - r.arrival_ns <= self.deadline_ns
+        if r.data_ok and fresh and r.distance > self.spec.d_min:
+            r.hold_kind = None
+            r.value = self.restart_value
+            return [self._emit(r, "command", now_ns)]
+        return [self._emit(r, r.reason, now_ns)]
+
+    def on_resume(self, msg: Resume, now_ns: int) -> list[Override]:
+        """A Resume request: resume() once per (source, stamp_ns), so resends release at most once. ValueError for another cell or robot."""
+        if msg.cell != self.cell.name:
+            raise ValueError(f"Resume for cell {msg.cell!r}, this decider serves {self.cell.name!r}")
+        self._robot(msg.robot)
+        ident = (msg.robot, msg.source, msg.stamp_ns)
+        if ident in self._resumes:
+            return []
+        self._resumes.append(ident)
+        return self.resume(msg.robot, now_ns)
+
+    def d_max_for(self, msg: Closest) -> float:
+        """The warning zone's upper bound for this Closest under the decider's policy."""
+        s = self.spec
+        if self.policy == "constant":
+            return s.d_max
+        r = self._robot(msg.robot)
+        # The link's speed, whatever its direction: stopping distance depends on speed, and a
+        # tangential motion can turn toward the obstacle within the stop.
+        vx, vy, vz = msg.point_velocity
+        v = max(msg.link_speed, math.sqrt(vx * vx + vy * vy + vz * vz))
+        if self.policy == "adaptive":
+            return braking_d_max(v, r.brake_decel, r.brake_jerk, s.reaction_time, s.cushion, s.d_bar, s.d_max)
+        a = abs(msg.link_accel) if abs(msg.link_accel) >= _MIN_MEASURED else r.brake_decel
+        j = abs(msg.link_jerk) if abs(msg.link_jerk) >= _MIN_MEASURED else r.brake_jerk
+        return paper_d_max(v, a, j, s.d_bar, s.d_max)
+
+    # --- laws ----------------------------------------------------------------------
+
+    def _reduce(self, v: float, ratio: float, dt: float, last_ratio: float | None) -> float:
+        if self.law == "rate_independent":
+            if last_ratio is not None:
+                # Approaching at both ends of the interval: its ratio is the geometric mean of the two
+                # (the trapezoid rule of the continuous law), so a slow decider matches a fast one.
+                ratio = math.sqrt(last_ratio * ratio)
+            return v * ratio ** (max(dt, 0.0) / self.spec.t_ref)
+        if self.law == "paper":
+            return v * ratio
+        return min(ratio, v + self.linear_rate * self._recovery_dt(dt))
+
+    def _recover(self, v: float, dt: float, last_ratio: float | None) -> float:
+        if self.law == "rate_independent":
+            if last_ratio is not None:
+                # The interval since the last approaching sample is not known to be receding: it keeps that
+                # sample's reduction, and recovery counts from here. Without this a slow decider would credit
+                # a whole (long) cycle of recovery to time spent approaching, and drift from a fast one.
+                return v * last_ratio ** (max(dt, 0.0) / self.spec.t_ref)
+            g = self.spec.recovery ** (self._recovery_dt(dt) / self.spec.t_ref)
+            return min(1.0, max(v, RECOVERY_FLOOR) * g) if g > 1.0 else v
+        if self.law == "paper":
+            return min(1.0, max(v, RECOVERY_FLOOR) * self.spec.recovery) if self.spec.recovery > 1.0 else v
+        return min(1.0, v + self.linear_rate * self._recovery_dt(dt))
+
+    def _recovery_dt(self, dt: float) -> float:
+        # A gap in the stamps is time we know nothing about: it never earns more than one deadline of recovery.
+        return min(max(dt, 0.0), self.deadline_s)
+
+    # --- helpers -------------------------------------------------------------------
+
+    def _robot(self, robot: str) -> _Robot:
+        r = self._robots.get(robot)
+        if r is None:
+            raise ValueError(f"cell {self.cell.name!r} has no robot {robot!r}")
+        return r
+
+    def _begin(self, now_ns: int) -> None:
+        if self.start_ns is None:
+            self.start_ns = now_ns
+
+    def _fault(self, r: _Robot, reason: str, now_ns: int) -> Override:
+        r.warning_ratio = None
+        if r.hold_kind is None:
+            r.hold_kind = "fault"
+        r.value = 0.0
+        return self._emit(r, reason, now_ns)
+
+    def _emit(self, r: _Robot, reason: str, now_ns: int) -> Override:
+        r.reason = reason
+        r.last_out_ns = now_ns
+        held = r.hold_kind is not None
+        value = 0.0 if held else min(max(r.value, 0.0), 1.0)
+        return Override(
+            cell=self.cell.name, robot=r.id, cycle=r.cycle, stamp_ns=now_ns, value=value, hold=held,
+            policy=self.policy, law=self.law, distance=r.distance, d_min=self.spec.d_min, d_max=r.d_max,
+            approaching=r.approaching, reason=reason,
+        )

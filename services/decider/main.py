@@ -1,0 +1,199 @@
+"""`cellguard decider`: Zenoh around the pure decider core, on one try_recv loop that also runs the deadline ticks."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+
+from services.common.zenoh_io import add_zenoh_arguments
+from services.decider.core import APPROACH, DEADBAND, LAWS, POLICIES
+
+POLL_S = 0.001  # longest the loop sleeps with nothing to read: bounds added latency (0.5 ms mean) and deadline jitter
+CLOSEST_QUEUE = 256  # Zenoh ring: when the decider falls behind the oldest Closest goes first
+RESUME_QUEUE = 16
+BATCH = 64  # samples handled before the deadlines are checked again
+LOG_INTERVAL_NS = 5_000_000_000
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("cell", metavar="CELL", help="cell file (YAML)")
+    p.add_argument("--policy", choices=POLICIES, help="warning zone: constant (1), adaptive (2, braking distance) or "
+                   "adaptive_paper (2 as printed, reproduction only); default: the cell's policy.kind")
+    p.add_argument("--law", choices=LAWS, help="override law; default: the cell's policy.law")
+    p.add_argument("--approach", choices=APPROACH, default="own",
+                   help="approaching = own link closes the gap (default, the paper's) or the gap closes at all (relative)")
+    p.add_argument("--deadband", type=_nonneg, default=DEADBAND, metavar="M/S",
+                   help=f"closing speeds up to this are not approaching (default {DEADBAND:g})")
+    p.add_argument("--deadline", type=_positive, metavar="S",
+                   help="hold a robot with no Closest for this long (default: the cell's policy.deadline_s, at least 2 cycles)")
+    p.add_argument("--max-age", type=_nonneg, metavar="S",
+                   help="hold on a Closest whose joint stamp is older than this (default: the cell's max_pose_age_s; "
+                        "0 turns the check off, for a controller clock not synchronised to this host)")
+    add_zenoh_arguments(p)
+
+
+def _number(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if v != v or v in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {s}")
+    return v
+
+
+def _positive(s: str) -> float:
+    v = _number(s)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {s}")
+    return v
+
+
+def _nonneg(s: str) -> float:
+    v = _number(s)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {s}")
+    return v
+
+
+def _err(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+class _Limiter:
+    """At most one line per kind per interval, saying how many were held back."""
+
+    def __init__(self):
+        self._last: dict[str, int] = {}
+        self._held: dict[str, int] = {}
+
+    def line(self, kind: str, message: str, now_ns: int) -> str | None:
+        last = self._last.get(kind)
+        if last is not None and now_ns - last < LOG_INTERVAL_NS:
+            self._held[kind] = self._held.get(kind, 0) + 1
+            return None
+        self._last[kind] = now_ns
+        held = self._held.pop(kind, 0)
+        return message + (f" (and {held} more since the last report)" if held else "")
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from protocol import keys
+    from protocol.errors import ProtocolError
+    from protocol.messages import Closest, decode
+    from services.common.cell import CellError, load_cell
+    from services.common.zenoh_io import Outbox, instance_id, open_session
+    from services.decider.core import Decider
+    from protocol.messages import Resume
+
+    try:
+        cell = load_cell(args.cell)
+    except CellError as exc:
+        _err(f"error: {exc}")
+        return 2
+    try:
+        core = Decider(cell, args.policy, args.law, approach=args.approach, deadband=args.deadband,
+                       deadline_s=args.deadline, max_age_s=args.max_age)
+    except ValueError as exc:
+        _err(f"error: {exc}")
+        return 2
+
+    # Stamps cross processes (wall clock); intervals follow the monotonic clock.
+    wall0, mono0 = time.time_ns(), time.monotonic_ns()
+
+    def clock() -> int:
+        return wall0 + time.monotonic_ns() - mono0
+
+    session = open_session(args)
+    out = Outbox(session)
+    token = session.liveliness().declare_token(keys.alive(cell.name, "decider", instance_id()))
+    sub = session.declare_subscriber(keys.all_closest(cell.name), zenoh.handlers.RingChannel(CLOSEST_QUEUE))
+    rsub = session.declare_subscriber(keys.all_resume(cell.name), zenoh.handlers.RingChannel(RESUME_QUEUE))
+    override_keys = {r: keys.override(cell.name, r) for r in core.robots}
+    core.start_ns = clock()
+
+    stop = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.append(True))
+
+    limiter = _Limiter()
+    rejected: dict[str, int] = {}
+
+    def reject(kind: str, key: str, problem: str, now: int) -> None:
+        rejected[kind] = rejected.get(kind, 0) + 1
+        line = limiter.line(kind, f"decider rejected a sample on {key} ({kind}): {problem}", now)
+        if line:
+            _err(line)
+
+    def publish(overrides) -> None:
+        for ov in overrides:
+            out.put(override_keys[ov.robot], ov)
+
+    def on_closest(sample) -> None:
+        key = str(sample.key_expr)
+        now = clock()
+        try:
+            k = keys.parse(key)
+            msg = decode(sample.payload.to_bytes(), Closest)
+        except ProtocolError as exc:
+            # The robot's deadline keeps running: bad data ends in HOLD "deadline", never in a speed-up.
+            reject("malformed", key, str(exc), now)
+            return
+        if msg.cell != cell.name:
+            reject("cell", key, f"Closest for cell {msg.cell!r}; this decider serves {cell.name!r}", now)
+        elif msg.robot != k.robot or msg.robot not in override_keys:
+            reject("robot", key, f"Closest for robot {msg.robot!r} on the key of {k.robot!r} (cell robots: {', '.join(core.robots)})", now)
+        else:
+            publish(core.on_closest(msg, now))
+
+    def on_resume(sample) -> None:
+        key = str(sample.key_expr)
+        now = clock()
+        try:
+            robot = keys.parse(key).robot
+            msg = decode(sample.payload.to_bytes(), Resume)
+        except ProtocolError as exc:
+            reject("resume", key, str(exc), now)
+            return
+        if msg.cell != cell.name or msg.robot != robot or robot not in override_keys:
+            reject("resume", key, f"resume for {msg.cell}/{msg.robot} on {key!r}", now)
+            return
+        res = core.on_resume(msg, now)
+        if res:
+            ov = res[0]
+            state = "released" if not ov.hold else f"still held ({ov.reason}, distance {ov.distance:.3f} m)"
+            print(f"decider: resume of {robot} from {msg.source}: {state}", flush=True)
+        publish(res)
+
+    print(f"decider ready: cell {cell.name}, policy {core.policy}, law {core.law}, approach {core.approach}, "
+          f"deadline {core.deadline_s:g} s, robots {', '.join(core.robots)}", flush=True)
+    try:
+        while not stop:
+            busy = False
+            for _ in range(BATCH):
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                busy = True
+                on_closest(sample)
+            while (sample := rsub.try_recv()) is not None:
+                busy = True
+                on_resume(sample)
+            publish(core.tick(clock()))
+            if not busy:
+                time.sleep(POLL_S)
+    finally:
+        if rejected:
+            _err("decider: rejected " + ", ".join(f"{n} {kind}" for kind, n in sorted(rejected.items())))
+        for thing in (token, sub, rsub):
+            try:
+                thing.undeclare()
+            except Exception:
+                pass
+        out.close()
+        session.close()
+    return 0

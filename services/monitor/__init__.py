@@ -1,0 +1,1 @@
+"""Monitor: a live terminal view of a cell, fed only by Zenoh."""

@@ -1,0 +1,170 @@
+"""`cellguard record`: one subscriber on `cellguard/<cell>/**` drained into the MCAP trace writer, on one loop."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import sys
+import time
+
+from services.common.zenoh_io import add_zenoh_arguments
+
+QUEUE = 65536  # samples Zenoh may hold for us: ~20 s of every two_arm topic, so a slow disk stalls instead of losing
+BATCH = 2000  # samples taken per turn before the loop looks at liveliness and the flush clock
+IDLE_S = 0.002  # sleep when nothing came; the queue holds what arrives meanwhile
+DRAIN_S = 2.0  # at most this long spent writing what is still queued when asked to stop
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("cell", metavar="CELL", help="cell file (YAML); its text and file hashes are embedded in the trace")
+    p.add_argument("-o", "--output", required=True, metavar="FILE.mcap", help="trace to write")
+    p.add_argument("--force", action="store_true", help="overwrite FILE if it exists (default: refuse)")
+    p.add_argument("--flush-interval", type=_interval, default=0.25, metavar="S",
+                   help="longest a received sample stays in memory before it is in the file, i.e. what kill -9 may lose (default 0.25)")
+    p.add_argument("--chunk-kib", type=_kib, default=64, metavar="KIB", help="zstd chunk size (default 64)")
+    p.add_argument("--no-viz", action="store_true",
+                   help="do not add the 3D view channel cellguard/<cell>/viz/closest (foxglove.SceneUpdate of each Closest)")
+    add_zenoh_arguments(p)
+
+
+def _interval(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {s!r}") from None
+    if not 0.01 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be between 0.01 and 1 s, got {s}")
+    return v
+
+
+def _kib(s: str) -> int:
+    if not s.isdigit() or not 1 <= int(s) <= 65536:
+        raise argparse.ArgumentTypeError(f"expected KiB between 1 and 65536, got {s!r}")
+    return int(s)
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from protocol import keys
+    from services.common.cell import CellError, load_cell
+    from services.common.zenoh_io import instance_id, open_session
+    from services.recorder.core import LogLimiter, TraceWriter, make_provenance
+
+    try:
+        cell = load_cell(args.cell)
+    except CellError as exc:
+        print(f"error: {exc}", file=sys.stderr, flush=True)
+        return 2
+    out_path = args.output
+    if os.path.exists(out_path) and not args.force:
+        print(f"error: {out_path} exists (give --force to overwrite it)", file=sys.stderr, flush=True)
+        return 2
+    parent = os.path.dirname(os.path.abspath(out_path))
+    if not os.path.isdir(parent):
+        print(f"error: cannot write {out_path}: folder {parent} does not exist", file=sys.stderr, flush=True)
+        return 2
+
+    # Stamps cross processes (wall clock); log times follow the monotonic clock so they never go back.
+    wall0, mono0 = time.time_ns(), time.monotonic_ns()
+
+    def clock() -> int:
+        return wall0 + time.monotonic_ns() - mono0
+
+    prov = make_provenance(cell, sys.argv, socket.gethostname(), clock())
+    session = open_session(args)
+    try:
+        f = open(out_path, "wb" if args.force else "xb")
+    except OSError as exc:
+        session.close()
+        print(f"error: cannot write {out_path}: {exc.strerror or exc}", file=sys.stderr, flush=True)
+        return 1
+
+    viz = None if args.no_viz else (cell.policy.d_min, cell.policy.d_max)
+    try:
+        tw = TraceWriter(f, chunk_size=args.chunk_kib * 1024, flush_interval_ns=int(args.flush_interval * 1e9), viz=viz)
+        tw.add_provenance(prov, clock())
+    except OSError as exc:
+        session.close()
+        print(f"error: cannot write {out_path}: {exc.strerror or exc}", file=sys.stderr, flush=True)
+        return 1
+    fifo = zenoh.handlers.FifoChannel
+    sub = session.declare_subscriber(keys.everything(cell.name), fifo(QUEUE))
+    live = session.liveliness().declare_subscriber(keys.all_alive(cell.name), fifo(1024), history=True)
+    token = session.liveliness().declare_token(keys.alive(cell.name, "recorder", instance_id()))
+    limiter = LogLimiter()
+    put = zenoh.SampleKind.PUT
+
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: stop.append(signum))
+
+    def take(s) -> None:
+        now = clock()
+        payload = s.payload.to_bytes() if s.kind == put else b""
+        problem = tw.write(str(s.key_expr), payload, now, str(s.encoding))
+        if problem:
+            msg = limiter.line("bad", f"recorder: recorded raw: {problem}", now)
+            if msg:
+                _log(msg)
+
+    def drain(limit: int) -> int:
+        n = 0
+        while n < limit:
+            s = sub.try_recv()
+            if s is None:
+                break
+            take(s)
+            n += 1
+        while True:
+            s = live.try_recv()
+            if s is None:
+                break
+            tw.write_liveliness(str(s.key_expr), s.kind == put, clock())
+        return n
+
+    started = clock()
+    print(f"recorder ready: {keys.everything(cell.name)} -> {out_path}", flush=True)
+    failure = None
+    try:
+        while not stop:
+            n = drain(BATCH)
+            tw.tick(clock())
+            if n == 0:
+                time.sleep(IDLE_S)
+        # What Zenoh already handed us is part of the run: write it before closing.
+        end = time.monotonic() + DRAIN_S
+        while drain(BATCH) and time.monotonic() < end:
+            pass
+    except OSError as exc:  # full disk, lost mount: what was flushed stays readable
+        failure = exc
+    finally:
+        for entity in (token, live, sub):
+            try:
+                entity.undeclare()
+            except Exception:
+                pass
+        now = clock()
+        if failure is None:
+            try:
+                tw.finish(now)
+            except OSError as exc:
+                failure = exc
+        try:
+            f.close()
+        except OSError:
+            pass
+        session.close()
+    secs = (now - started) / 1e9
+    if failure is not None:
+        print(f"error: writing {out_path} failed after {secs:.1f} s ({failure.strerror or failure}); "
+              f"it reads back up to the last flush with services.recorder.core.read_messages", file=sys.stderr, flush=True)
+        return 1
+    print(f"recorder: {tw.summary_line()} in {secs:.1f} s -> {out_path}", flush=True)
+    return 0

@@ -1,0 +1,157 @@
+"""`cellguard replay`: a recorded trace back onto Zenoh (same keys, payloads, encodings, timing), on one loop."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+
+from services.common.zenoh_io import add_zenoh_arguments
+
+SLEEP_MAX_S = 0.05  # longest single sleep, so a stop signal is seen promptly
+LINGER_S = 0.2  # after the last put, before closing: lets the transport deliver what it still queues
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", metavar="FILE.mcap", help="trace written by `cellguard record` (a cut one too)")
+    p.add_argument("--speed", type=_speed, default=1.0, metavar="X",
+                   help="time scale: 2 = twice as fast, 0 = as fast as possible (default 1)")
+    p.add_argument("--only", action="append", default=[], metavar="KEYEXPR",
+                   help="republish only topics matching this Zenoh key expression (repeatable), e.g. 'cellguard/two_arm/robot/*/joints'")
+    p.add_argument("--replace", default="", metavar="SERVICES",
+                   help="comma-separated services whose outputs are left out so live ones recompute them: "
+                        "gateway (joints, commands), worker (distances), aggregator (closest), decider (overrides), sim (truth, obstacle poses)")
+    p.add_argument("--wait", type=_seconds, default=1.0, metavar="S",
+                   help="wait up to S for a subscriber to match before starting, so the first messages are not lost (default 1)")
+    # Placeholder: the offline re-decision mode replaces this (it will re-run the step functions on the trace).
+    p.add_argument("--check", action="store_true", help="re-run the services' step functions offline and compare (not available yet)")
+    add_zenoh_arguments(p)
+
+
+def _speed(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if not (0 <= v < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {s}")
+    return v
+
+
+def _seconds(s: str) -> float:
+    v = _speed(s)
+    if v > 60:
+        raise argparse.ArgumentTypeError(f"at most 60 s, got {s}")
+    return v
+
+
+def _parsed(topic: str):
+    from protocol import keys
+    from protocol.errors import ProtocolError
+
+    try:
+        return keys.parse(topic)
+    except ProtocolError:
+        return None
+
+
+def _err(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.check:
+        _err("error: replay --check is not available yet")
+        return 3
+
+    import os
+
+    import zenoh
+
+    from protocol import keys
+    from services.common.zenoh_io import instance_id, open_session
+    from services.recorder.core import TraceError, read_channels, read_messages
+    from services.replay.core import Pacer, Selection, Tally, channel_encoding, channel_kind, parse_replace
+
+    if not os.path.isfile(args.file):
+        _err(f"error: {args.file}: no such file")
+        return 2
+    try:
+        drop = parse_replace(args.replace)
+    except ValueError as exc:
+        _err(f"error: --replace: {exc}")
+        return 2
+    try:
+        sel = Selection(args.only, drop)
+    except Exception as exc:  # zenoh says what is wrong with the expression
+        _err(f"error: --only: invalid key expression ({exc})")
+        return 2
+    try:
+        channels = read_channels(args.file)
+    except TraceError as exc:
+        _err(f"error: {args.file}: {exc}")
+        return 2
+
+    session = open_session(args)
+    cells = sorted({k.cell for k in map(_parsed, (c.topic for c in channels.values())) if k is not None})
+    tokens = [session.liveliness().declare_token(keys.alive(c, "replay", instance_id())) for c in cells]
+    # BLOCK: a replay at speed 0 outruns the transport; waiting beats dropping recorded data.
+    block = zenoh.CongestionControl.BLOCK
+    pubs = {}
+    for ch in channels.values():
+        if ch.topic in pubs or not sel.keep(ch.topic, channel_kind(ch.topic, ch.metadata)):
+            continue
+        enc = channel_encoding(ch.message_encoding, ch.metadata)
+        pubs[ch.topic] = session.declare_publisher(ch.topic, encoding=zenoh.Encoding(enc), congestion_control=block)
+
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: stop.append(signum))
+
+    if pubs and args.wait > 0:
+        end = time.monotonic() + args.wait
+        while not stop and time.monotonic() < end and not any(p.matching_status.matching for p in pubs.values()):
+            time.sleep(0.01)
+
+    pacer = Pacer(args.speed)
+    tally = Tally()
+    started = time.monotonic()
+    try:
+        for _schema, ch, msg in read_messages(args.file):
+            if stop:
+                break
+            pub = pubs.get(ch.topic)
+            if pub is None:
+                if not sel.keep(ch.topic, channel_kind(ch.topic, ch.metadata)):
+                    tally.add(msg.log_time, False)
+                    continue
+                # a channel the pre-scan did not list (a file still being written)
+                enc = channel_encoding(ch.message_encoding, ch.metadata)
+                pub = pubs[ch.topic] = session.declare_publisher(ch.topic, encoding=zenoh.Encoding(enc), congestion_control=block)
+            due = pacer.due_ns(msg.log_time, time.monotonic_ns())
+            while not stop:
+                wait = (due - time.monotonic_ns()) / 1e9
+                if wait <= 0:
+                    break
+                time.sleep(min(wait, SLEEP_MAX_S))
+            if stop:
+                break
+            pub.put(msg.data)
+            tally.add(msg.log_time, True)
+    except TraceError as exc:
+        _err(f"error: {args.file}: {exc}")
+        return 2
+    finally:
+        if tally.sent:
+            time.sleep(LINGER_S)
+        for p in [*pubs.values(), *tokens]:
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        session.close()
+    how = " (stopped)" if stop else ""
+    print(f"replay: {tally.sent} messages in {time.monotonic() - started:.2f} s, recorded span {tally.span_s:.2f} s, "
+          f"{tally.left_out} left out{how}", flush=True)
+    return 0

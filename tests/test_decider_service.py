@@ -1,0 +1,270 @@
+"""The decider process over a real router: Closest in, Override out, bad payloads, deadlines, resume via `cellguard resume`."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import pytest
+import yaml
+
+from conftest import TWO_ARM
+from protocol import keys
+from protocol.messages import Closest, Override, decode, encode
+
+CELL = "two_arm"
+WAIT = 30.0  # generous: the machine is shared
+
+
+def closest(d, speed=0.0, cycle=0, robot="ur5", complete=True, cell=CELL, link_speed=None):
+    return Closest(
+        cell=cell, robot=robot, cycle=cycle, stamp_ns=time.time_ns(), distance=d, link="forearm_link",
+        other="obstacle:block", point=(0.0, 0.0, 0.0), other_point=(d, 0.0, 0.0), point_velocity=(speed, 0.0, 0.0),
+        other_velocity=(0.0, 0.0, 0.0), approach_speed=speed, link_speed=abs(speed) if link_speed is None else link_speed,
+        link_accel=0.0, link_jerk=0.0, complete=complete,
+    )
+
+
+class Overrides:
+    """Every Override of the cell the test session receives, decoded, in arrival order."""
+
+    def __init__(self, session):
+        self.items: list[Override] = []
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(keys.all_overrides(CELL), self._on)
+
+    def _on(self, sample):
+        ov = decode(sample.payload.to_bytes(), Override)
+        with self._lock:
+            self.items.append(ov)
+
+    def of(self, robot="ur5", since_ns=0) -> list[Override]:
+        with self._lock:
+            return [o for o in self.items if o.robot == robot and o.stamp_ns >= since_ns]
+
+    def wait(self, pred, robot="ur5", since_ns=0, timeout=WAIT, what="a matching override") -> Override:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for o in self.of(robot, since_ns):
+                if pred(o):
+                    return o
+            time.sleep(0.01)
+        tail = self.of(robot)[-5:]
+        raise AssertionError(f"no {what} for {robot} within {timeout}s; last: {tail}")
+
+
+class Pump:
+    """Publishes one robot's Closest at a steady rate from a thread; distance/speed/completeness can be changed on the fly."""
+
+    def __init__(self, session, robot="ur5", period=0.02, key=None):
+        self.pub = session.declare_publisher(key or keys.closest(CELL, robot))
+        self.robot, self.period = robot, period
+        self.d, self.speed, self.complete = 1.0, 0.0, True
+        self.cycle = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def set(self, d=None, speed=None, complete=None) -> int:
+        """Change what is published; returns the first cycle that carries it."""
+        if d is not None:
+            self.d = d
+        if speed is not None:
+            self.speed = speed
+        if complete is not None:
+            self.complete = complete
+        return self.cycle + 2  # the cycle being published now may still carry the old values
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.cycle += 1
+            self.pub.put(encode(closest(self.d, self.speed, self.cycle, self.robot, self.complete)))
+            self._stop.wait(self.period)
+
+    def stop(self):
+        if not self._stop.is_set():
+            self._stop.set()
+            self._t.join(5)
+            self.pub.undeclare()
+
+
+@pytest.fixture
+def overrides(zsession):
+    return Overrides(zsession)
+
+
+@pytest.fixture
+def pumps(zsession):
+    made = []
+
+    def make(**kw) -> Pump:
+        p = Pump(zsession, **kw)
+        made.append(p)
+        return p
+
+    yield make
+    for p in made:
+        p.stop()
+
+
+def start_decider(spawn, router, *extra, cell=TWO_ARM):
+    pr = spawn(["decider", cell, "--connect", router, *extra], name="decider")
+    pr.wait_output("decider ready", timeout=WAIT)
+    return pr
+
+
+def manual_cell(tmp_path) -> str:
+    """A copy of the two-arm cell whose HOLD is released only by command."""
+    src = Path(TWO_ARM)
+    data = yaml.safe_load(src.read_text())
+    for r in data["robots"]:
+        if r.get("tool"):
+            r["tool"]["mesh"] = str((src.parent / r["tool"]["mesh"]).resolve())
+    data["policy"]["auto_resume"] = False
+    path = tmp_path / "two_arm_manual.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
+def run_tool(spawn, args, name) -> tuple[int, str]:
+    pr = spawn(args, name=name)
+    rc = pr.p.wait(timeout=60)
+    return rc, pr.output()
+
+
+# --- the decision loop ----------------------------------------------------------------
+
+
+def test_overrides_follow_closest_messages_and_hold_at_d_min(spawn, router, overrides, pumps):
+    dec = start_decider(spawn, router, "--deadline", "1.0", "--max-age", "5")
+    pump = pumps()
+    c = pump.set(d=1.0)
+    o = overrides.wait(lambda o: o.cycle >= c and o.reason == "clear", what="clear")
+    assert not o.hold and 0.0 < o.value <= 1.0
+    assert (o.cell, o.policy, o.law, o.d_min, o.d_max, o.distance) == (CELL, "constant", "rate_independent", 0.02, 0.45, 1.0)
+    c = pump.set(d=0.25, speed=0.3)
+    w = overrides.wait(lambda o: o.cycle >= c + 3, what="three warnings")
+    ws = [x for x in overrides.of() if x.cycle >= c and x.cycle <= w.cycle]
+    assert all(x.reason == "warning" and x.approaching and not x.hold for x in ws)
+    assert all(b.value < a.value for a, b in zip(ws, ws[1:]))  # lowered every cycle
+    c = pump.set(d=0.01, speed=0.0)
+    h = overrides.wait(lambda o: o.cycle >= c, what="hold")
+    assert (h.hold, h.value, h.reason, h.distance) == (True, 0.0, "hold", 0.01)
+    pump.set(d=0.3, speed=-0.1)  # auto-resume: d > d_min + hysteresis, receding
+    o = overrides.wait(lambda o: o.cycle > h.cycle and not o.hold, what="release")
+    assert not o.hold and o.value == pytest.approx(0.1) and o.reason == "receding"
+    assert dec.alive()
+    assert dec.stop() == 0
+
+
+def test_policy_and_law_flags_are_what_runs(spawn, router, overrides, pumps):
+    start_decider(spawn, router, "--policy", "adaptive", "--law", "paper", "--deadline", "1.0", "--max-age", "5")
+    pump = pumps()
+    c = pump.set(d=0.4, speed=2.0)
+    o = overrides.wait(lambda o: o.cycle >= c, what="adaptive override")
+    assert (o.policy, o.law, o.d_max, o.reason) == ("adaptive", "paper", 0.45, "warning")
+    c = pump.set(d=0.4, speed=0.0)
+    o = overrides.wait(lambda o: o.cycle >= c, what="slow adaptive override")
+    assert o.d_max == 0.3 and o.reason == "clear"
+
+
+def test_garbage_is_reported_and_ends_in_a_deadline_hold(spawn, router, overrides, pumps, zsession):
+    dec = start_decider(spawn, router, "--deadline", "0.2")
+    pump = pumps()
+    c = pump.set(d=1.0)
+    good = overrides.wait(lambda o: o.cycle >= c and not o.hold, what="a running override")
+    pump.stop()
+    overrides.wait(lambda o: o.cycle >= pump.cycle, what="the last good cycle's override")
+    bad = zsession.declare_publisher(keys.closest(CELL, "ur5"))
+    t_bad = time.time_ns()
+    wrong = encode(closest(0.9, robot="ur10", cycle=10**6))  # another robot's message on ur5's key
+    foreign = encode(closest(0.9, cell="elsewhere", cycle=10**6))
+    end = time.monotonic() + 1.5
+    while time.monotonic() < end:
+        for payload in (b"not json", b'{"schema_version": 1}', wrong, foreign):
+            bad.put(payload)
+        time.sleep(0.02)
+    o = overrides.wait(lambda o: o.reason == "deadline", since_ns=t_bad, what="deadline hold")
+    assert o.hold and o.value == 0.0 and o.cycle >= good.cycle  # the last good cycle
+    after = overrides.of(since_ns=t_bad)
+    assert after and all(x.hold and x.reason == "deadline" for x in after)  # bad data never speeds it up
+    assert dec.alive()
+    out = dec.wait_output("(malformed)")
+    assert f"decider rejected a sample on {keys.closest(CELL, 'ur5')} (malformed)" in out
+    assert "(robot)" in out and "(cell)" in out
+    assert out.count("(malformed):") <= 2  # rate-limited
+    bad.undeclare()
+    assert dec.stop() == 0
+    assert "decider: rejected" in dec.log_path.read_text()
+
+
+def test_no_input_at_all_holds_every_robot(spawn, router, overrides):
+    start_decider(spawn, router, "--deadline", "0.1")
+    for robot in ("ur5", "ur10"):
+        o = overrides.wait(lambda o: True, robot=robot, what="deadline")
+        assert (o.hold, o.reason, o.value) == (True, "deadline", 0.0)
+
+
+def test_incomplete_or_old_closest_holds(spawn, router, overrides, pumps, zsession):
+    start_decider(spawn, router, "--deadline", "1.0", "--max-age", "5")
+    pump = pumps()
+    c = pump.set(d=1.0, complete=False)
+    o = overrides.wait(lambda o: o.cycle >= c, what="incomplete hold")
+    assert (o.hold, o.reason) == (True, "incomplete")
+    pump.stop()
+    old = msgspec.structs.replace(closest(1.0, cycle=10**6), stamp_ns=time.time_ns() - 10 * 10**9)
+    zsession.put(keys.closest(CELL, "ur5"), encode(old))
+    o = overrides.wait(lambda o: o.cycle == 10**6, what="stale hold")
+    assert (o.hold, o.reason) == (True, "stale")
+
+
+# --- resume -------------------------------------------------------------------------------
+
+
+def test_manual_resume_cell_needs_cellguard_resume(spawn, router, overrides, pumps, tmp_path):
+    cell = manual_cell(tmp_path)
+    dec = start_decider(spawn, router, "--deadline", "1.0", "--max-age", "5", cell=cell)
+    pump = pumps()
+    c = pump.set(d=0.8)
+    o = overrides.wait(lambda o: o.cycle >= c and not o.hold, what="running")
+    rc, out = run_tool(spawn, ["resume", cell, "ur5", "--connect", router], "resume-free")
+    assert rc == 0 and "ur5 is not held" in out, out
+
+    c = pump.set(d=0.01)
+    overrides.wait(lambda o: o.cycle >= c and o.hold, what="hold")
+    rc, out = run_tool(spawn, ["resume", cell, "ur5", "--connect", router, "--timeout", "2"], "resume-refused")
+    assert rc == 1 and "ur5 still held" in out and "reason hold" in out, out
+
+    c = pump.set(d=0.5, speed=-0.1)
+    time.sleep(0.5)
+    later = [x for x in overrides.of() if x.cycle >= c]
+    assert later and all(x.hold and x.reason == "hold" for x in later)  # no auto-resume in this cell
+    t = time.time_ns()
+    rc, out = run_tool(spawn, ["resume", cell, "ur5", "--connect", router, "--timeout", "10"], "resume")
+    assert rc == 0 and "ur5 released" in out, out
+    first = overrides.wait(lambda o: not o.hold, since_ns=t, what="release")
+    assert first.reason == "command" and first.value == pytest.approx(0.1)
+    after = overrides.wait(lambda o: not o.hold and o.cycle > first.cycle, since_ns=t, what="recovery")
+    assert after.value >= first.value and after.value < 0.5  # recovers from low, no jump
+    assert "resume of ur5 from cellguard-resume@" in dec.output()
+
+
+def test_resume_tool_errors(spawn, router, tmp_path):
+    rc, out = run_tool(spawn, ["resume", TWO_ARM, "ur3", "--connect", router], "resume-robot")
+    assert rc == 2 and "no robot 'ur3'" in out
+    rc, out = run_tool(spawn, ["resume", TWO_ARM, "ur5", "--connect", router], "resume-nobody")
+    assert rc == 1 and "no decider is running" in out
+
+
+def test_bad_cell_is_one_line_and_exit_2(spawn, tmp_path):
+    rc, out = run_tool(spawn, ["decider", str(tmp_path / "missing.yaml")], "decider-bad")
+    lines = [ln for ln in out.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("error:") and "missing.yaml" in lines[0]
+
+
+def test_sigint_exits_0(spawn, router):
+    dec = start_decider(spawn, router)
+    assert dec.stop(signal.SIGINT) == 0

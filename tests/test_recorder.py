@@ -1,0 +1,380 @@
+"""Recorder: the trace writer (channels, schemas, raw samples, provenance), reading cut files, and a real run recorded live."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import time
+from collections import defaultdict
+
+import pytest
+from mcap.reader import make_reader
+
+from conftest import TWO_ARM
+from protocol import keys
+from protocol.messages import (
+    Closest,
+    ControllerCommand,
+    DistanceReport,
+    JointState,
+    LinkDistance,
+    ObstaclePose,
+    Override,
+    SimTruth,
+    encode,
+)
+from services.common.cell import load_cell
+from services.recorder.core import (
+    META_CELL,
+    META_FILES,
+    TraceError,
+    TraceWriter,
+    make_provenance,
+    read_info,
+    read_messages,
+)
+
+CELL = "two_arm"
+T0 = 1_700_000_000_000_000_000
+MS = 1_000_000
+
+
+# --- message builders (also used by test_replay and test_monitor) --------------------------------------
+
+
+def joint(robot: str, cycle: int, t: int) -> JointState:
+    return JointState(cell=CELL, robot=robot, cycle=cycle, stamp_ns=t, received_ns=t + 100_000,
+                      positions=(0.001 * cycle,) * 6, velocities=(0.25,) * 6, override=1.0, state="RUN")
+
+
+def closest(robot: str, cycle: int, t: int, d: float = 0.321) -> Closest:
+    return Closest(cell=CELL, robot=robot, cycle=cycle, stamp_ns=t, distance=d, link="wrist_3_link", other="ur10:tool",
+                   point=(0.0, 0.1, 0.2), other_point=(0.0, 0.1, 0.5), point_velocity=(0.0, 0.0, 0.1),
+                   other_velocity=(0.0, 0.0, 0.0), approach_speed=0.1, link_speed=0.1, link_accel=0.0, link_jerk=0.0,
+                   complete=True)
+
+
+def override(robot: str, cycle: int, t: int, value: float = 0.5) -> Override:
+    return Override(cell=CELL, robot=robot, cycle=cycle, stamp_ns=t, value=value, hold=value == 0.0, policy="constant",
+                    law="linear", distance=0.321, d_min=0.02, d_max=0.45, approaching=True, reason="warning")
+
+
+def distance(robot: str, shard: str, cycle: int, t: int) -> DistanceReport:
+    return DistanceReport(cell=CELL, robot=robot, shard=shard, cycle=cycle, stamp_ns=t, distance=0.321, link="wrist_3_link",
+                          other="ur10:tool", point=(0.0, 0.1, 0.2), other_point=(0.0, 0.1, 0.5),
+                          links={"wrist_3_link": LinkDistance(0.321, "ur10:tool")}, compute_ns=800_000)
+
+
+def command(robot: str, cycle: int, t: int) -> ControllerCommand:
+    return ControllerCommand(cell=CELL, robot=robot, cycle=cycle, stamp_ns=t, override_cycle=cycle, value=0.5, hold=False,
+                             reason="override", acked=True, rtt_ns=300_000, latency_ns=2_000_000)
+
+
+def truth(tick: int, t: int) -> SimTruth:
+    return SimTruth(cell=CELL, tick=tick, stamp_ns=t, robots={"ur5": (0.0,) * 6, "ur10": (0.0,) * 6})
+
+
+def obstacle(t: int) -> ObstaclePose:
+    return ObstaclePose(cell=CELL, obstacle="clamp", stamp_ns=t, position=(0.3, 0.0, 0.4))
+
+
+def run_messages(seconds: float = 0.6, t0: int = T0):
+    """(key, payload, log_ns) of a plausible run: joints at 250 Hz per robot and what follows each cycle, truth at 500 Hz."""
+    out = []
+    n = int(seconds * 250)
+    for c in range(n):
+        t = t0 + c * 4 * MS
+        out.append((keys.sim_truth(CELL), encode(truth(2 * c, t)), t))
+        for r in ("ur5", "ur10"):
+            out.append((keys.joints(CELL, r), encode(joint(r, c, t)), t + 100_000))
+        for r in ("ur5", "ur10"):
+            out.append((keys.distance(CELL, r, "0"), encode(distance(r, "0", c, t)), t + 1 * MS))
+            out.append((keys.closest(CELL, r), encode(closest(r, c, t)), t + 1 * MS + 200_000))
+            out.append((keys.override(CELL, r), encode(override(r, c, t)), t + 1 * MS + 400_000))
+            out.append((keys.command(CELL, r), encode(command(r, c, t)), t + 2 * MS))
+        out.append((keys.sim_truth(CELL), encode(truth(2 * c + 1, t + 2 * MS)), t + 2 * MS + 50_000))
+        if c % 25 == 0:
+            out.append((keys.obstacle_pose(CELL, "clamp"), encode(obstacle(t)), t + 2 * MS + 60_000))
+    return out
+
+
+def write_trace(path, messages, *, alive=("gateway",), extra=(), flush_every: int = 0, cell=None) -> TraceWriter:
+    """A trace written by the recorder's own writer; ``extra`` samples (key, payload, log_ns) go last."""
+    with open(path, "wb") as f:
+        tw = TraceWriter(f)
+        if cell is not None:
+            tw.add_provenance(make_provenance(cell, ["cellguard", "record", "test"], "testhost", T0), T0)
+        for svc in alive:
+            tw.write_liveliness(keys.alive(CELL, svc, "h-1"), True, T0)
+        for i, (k, p, t) in enumerate(list(messages) + list(extra)):
+            tw.write(k, p, t)
+            if flush_every and i % flush_every == flush_every - 1:
+                tw.flush(t)
+        tw.finish(T0 + 10**10)
+    return tw
+
+
+@pytest.fixture(scope="module")
+def cell():
+    return load_cell(TWO_ARM)
+
+
+# --- writer and reader ----------------------------------------------------------------------
+
+
+def test_trace_round_trips_through_the_standard_reader(tmp_path, cell):
+    msgs = run_messages(0.2)
+    bad_json = (keys.joints(CELL, "ur5"), b"{not json", T0 + 10**9)
+    bad_schema = (keys.override(CELL, "ur5"), json.dumps({"cell": CELL, "value": 7}).encode(), T0 + 10**9 + 1)
+    foreign = ("cellguard/two_arm/lab/notes", b"hello", T0 + 10**9 + 2)
+    good_after_bad = (keys.joints(CELL, "ur5"), encode(joint("ur5", 10**6, T0)), T0 + 10**9 + 3)
+    path = tmp_path / "t.mcap"
+    tw = write_trace(path, msgs, extra=(bad_json, bad_schema, foreign, good_after_bad), cell=cell)
+    assert tw.raw == {"undecodable": 2, "unknown": 1}
+
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        got = list(r.iter_messages(log_time_order=False))
+        summary = r.get_summary()
+        metadata = {m.name: m.metadata for m in r.iter_metadata()}
+        attachments = list(r.iter_attachments())
+    got = [(ch, m, s) for s, ch, m in got if ch.metadata.get("kind") != "alive"]
+    assert [(ch.topic, m.data, m.log_time) for ch, m, _ in got] == [
+        (k, p, t) for k, p, t in msgs + [bad_json, bad_schema, foreign, good_after_bad]
+    ]
+    good_after_bad_channel = got[-1][0]
+    got = got[:-1]
+    assert good_after_bad_channel.schema_id != 0  # one bad sample does not send its key's later ones to the raw channel
+
+    # typed channels: one per key, schema named after the message type, JSON schema with an object root
+    for ch, m, schema in got[: len(msgs)]:
+        assert ch.message_encoding == "json" and schema.encoding == "jsonschema"
+        assert m.publish_time == json.loads(m.data)["stamp_ns"]
+        body = json.loads(schema.data)
+        assert body["type"] == "object" and body["title"] == schema.name
+    names = {s.name for s in summary.schemas.values()}
+    assert {"JointState", "SimTruth", "DistanceReport", "Closest", "Override", "ControllerCommand", "ObstaclePose"} <= names
+    typed = [c for c in summary.channels.values() if c.schema_id]
+    assert len({c.topic for c in typed}) == len(typed)
+    # raw samples: recorded byte for byte on a schemaless channel of the same topic, publish time = receive time
+    for ch, m, schema in got[len(msgs):]:
+        assert schema is None and ch.schema_id == 0 and ch.metadata["cellguard"] == "raw"
+        assert m.publish_time == m.log_time
+
+    assert metadata[META_CELL]["cell"] == "two_arm"
+    assert metadata[META_CELL]["version"]
+    assert metadata[META_CELL]["command"] == "cellguard record test"
+    files = metadata[META_FILES]
+    urdfs = [r.urdf for r in cell.robots]
+    tools = [r.tool.mesh for r in cell.robots]
+    for p in urdfs + tools:
+        assert files[p] == hashlib.sha256(open(p, "rb").read()).hexdigest()
+    assert any(p.endswith((".stl", ".dae", ".obj")) and "ur_description" in p for p in files), files
+    assert [a.name for a in attachments] == ["two_arm.yaml"]
+    assert attachments[0].data.decode() == open(TWO_ARM).read()
+
+    info = read_info(path)
+    assert info.complete and info.cell_name == "two_arm" and info.cell_text == open(TWO_ARM).read()
+    assert info.message_count == len(got) + 2  # + the liveliness record and good_after_bad
+    assert [(ch.topic, m.data) for _, ch, m in read_messages(path) if ch.metadata.get("kind") != "alive"][:-1] == [
+        (ch.topic, m.data) for ch, m, _ in got
+    ]
+
+
+def test_schemas_validate_what_is_recorded_and_the_3d_view(tmp_path):
+    jsonschema = pytest.importorskip("jsonschema")
+    path = tmp_path / "v.mcap"
+    with open(path, "wb") as f:
+        tw = TraceWriter(f, viz=(0.02, 0.45))
+        for k, p, t in run_messages(0.1):
+            tw.write(k, p, t)
+        tw.write(keys.closest(CELL, "ur10"), encode(closest("ur10", 99, T0, d=0.01)), T0 + 10**9)
+        tw.finish(T0 + 10**9)
+    rows = list(read_messages(path))
+    for schema, ch, m in rows:
+        jsonschema.Draft202012Validator(json.loads(schema.data)).validate(json.loads(m.data))
+    viz = [(ch, m) for _, ch, m in rows if ch.topic == "cellguard/two_arm/viz/closest"]
+    closests = [m for _, ch, m in rows if ch.metadata.get("kind") == "closest"]
+    assert len(viz) == len(closests) > 0
+    assert {ch.metadata["kind"] for ch, _ in viz} == {"viz"}
+    assert rows[[i for i, (_, ch, _) in enumerate(rows) if ch.metadata.get("kind") == "viz"][0]][0].name == "foxglove.SceneUpdate"
+    last = json.loads(viz[-1][1].data)["entities"][0]
+    assert last["id"] == "closest/ur10" and last["frame_id"] == "cell"
+    assert [(p["x"], p["y"], p["z"]) for p in last["lines"][0]["points"]] == [(0.0, 0.1, 0.2), (0.0, 0.1, 0.5)]
+    assert last["lines"][0]["color"]["r"] > 0.8 and last["lines"][0]["color"]["g"] < 0.2  # 1 cm: red
+    assert "10 mm" in last["texts"][0]["text"]
+
+
+def test_a_cut_file_reads_up_to_its_last_complete_chunk(tmp_path):
+    msgs = run_messages(0.4)
+    path = tmp_path / "whole.mcap"
+    flushed_at: list[tuple[int, int]] = []  # (file size after a flush, messages written by then)
+
+    with open(path, "wb") as f:
+        tw = TraceWriter(f)
+        for i, (k, p, t) in enumerate(msgs):
+            tw.write(k, p, t)
+            if i % 40 == 39:
+                tw.flush(t)
+                flushed_at.append((f.tell(), i + 1))
+        tw.finish(T0)
+    data = path.read_bytes()
+    expected = [(k, p) for k, p, _ in msgs]
+
+    cuts = sorted(set(range(0, len(data), max(1, len(data) // 150))) | {len(data) - 1, flushed_at[3][0], flushed_at[3][0] + 1})
+    standard_failed = 0
+    for cut in cuts:
+        part = data[:cut]
+        if cut < 8:
+            with pytest.raises(TraceError):
+                list(read_messages(io.BytesIO(part)))
+            continue
+        got = [(ch.topic, m.data) for _, ch, m in read_messages(io.BytesIO(part))]
+        assert got == expected[: len(got)], f"cut at {cut}: not a prefix"
+        safe = max((n for size, n in flushed_at if size <= cut), default=0)
+        assert len(got) >= safe, f"cut at {cut}: {len(got)} messages, {safe} were flushed before it"
+        assert not read_info(io.BytesIO(part)).complete
+        try:
+            sum(1 for _ in make_reader(io.BytesIO(part)).iter_messages())
+        except Exception:
+            standard_failed += 1
+    # Why read_messages exists: the standard reader looks for the footer first.
+    assert standard_failed > 0
+
+
+def test_flushes_only_when_the_oldest_sample_is_due(tmp_path):
+    with open(tmp_path / "f.mcap", "wb") as f:
+        tw = TraceWriter(f, flush_interval_ns=250 * MS)
+        assert not tw.tick(0)
+        tw.write(keys.joints(CELL, "ur5"), encode(joint("ur5", 1, T0)), T0)
+        size = f.tell()
+        assert not tw.tick(100 * MS)
+        assert f.tell() == size  # the chunk is still in memory
+        assert tw.tick(260 * MS)
+        assert f.tell() > size
+        assert not tw.tick(600 * MS)  # nothing new
+        tw.finish(600 * MS)
+
+
+def test_not_an_mcap_file_is_a_clear_error(tmp_path):
+    p = tmp_path / "x.mcap"
+    p.write_bytes(b"hello world, not mcap")
+    with pytest.raises(TraceError, match="not an MCAP file"):
+        list(read_messages(p))
+    with pytest.raises(TraceError, match="cannot open"):
+        read_info(tmp_path / "missing.mcap")
+
+
+# --- the process --------------------------------------------------------------------------------
+
+
+def _cycles_by_topic(rows):
+    seqs: dict[str, list[int]] = defaultdict(list)
+    times: dict[str, list[int]] = defaultdict(list)
+    payloads: dict[str, dict[int, bytes]] = defaultdict(dict)
+    for _, ch, m in rows:
+        kind = ch.metadata.get("kind")
+        if kind in ("joints", "sim_truth"):
+            d = json.loads(m.data)
+            n = d["cycle"] if kind == "joints" else d["tick"]
+            seqs[ch.topic].append(n)
+            times[ch.topic].append(m.log_time)
+            payloads[ch.topic][n] = m.data
+    return seqs, times, payloads
+
+
+SETTLE_NS = 1_000_000_000
+
+
+def _missing(seq, times, settle_ns=SETTLE_NS) -> set[int]:
+    """Cycles absent from a topic once a recorder has had it for settle_ns (up to the last one it got).
+
+    While a peer joins, Zenoh may move a route (router path to direct link) and drop a few samples
+    under heavy load; that happens before the recorder, so the first second is not judged.
+    """
+    kept = [n for n, t in zip(seq, times) if t - times[0] >= settle_ns]
+    return set(range(kept[0], kept[-1] + 1)) - set(kept) if kept else set()
+
+
+def test_record_a_real_run_then_sigterm_and_kill9(spawn, router, tmp_path):
+    from conftest import free_port
+
+    port = free_port()
+    spawn(["sim", TWO_ARM, "--port", port, "--truth", "--connect", router], name="sim").wait_output("sim listening")
+    gw = spawn(["gateway", TWO_ARM, "--controller", f"127.0.0.1:{port}", "--connect", router], name="gateway")
+    a_path, b_path = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    rec_a = spawn(["record", TWO_ARM, "-o", a_path, "--connect", router], name="rec-a")
+    rec_b = spawn(["record", TWO_ARM, "-o", b_path, "--connect", router], name="rec-b")
+    gw.wait_output("gateway connected", timeout=30)
+    rec_a.wait_output("recorder ready", timeout=30)
+    rec_b.wait_output("recorder ready", timeout=30)
+    time.sleep(3.0)
+
+    kill_ns = time.time_ns()
+    rec_b.kill9()
+    time.sleep(0.3)
+    assert rec_a.stop() == 0
+    out = rec_a.output()
+    assert "recorder: " in out and "joints" in out and "sim_truth" in out, out
+
+    # A finished properly: the standard reader reads it, with its summary
+    with open(a_path, "rb") as f:
+        r = make_reader(f)
+        rows = list(r.iter_messages())
+        summary = r.get_summary()
+    assert summary is not None and summary.statistics.message_count == len(rows)
+    seqs, times, payloads = _cycles_by_topic(rows)
+    ur5, ur10, tr = keys.joints(CELL, "ur5"), keys.joints(CELL, "ur10"), keys.sim_truth(CELL)
+    assert set(seqs) >= {ur5, ur10, tr}, sorted(seqs)
+    for topic, nominal in ((ur5, 250), (ur10, 250), (tr, 500)):
+        span = (times[topic][-1] - times[topic][0]) / 1e9
+        assert span > 2.5, (topic, span)
+        rate = (len(seqs[topic]) - 1) / span
+        assert 0.6 * nominal < rate < 1.2 * nominal, (topic, rate)
+    info = read_info(a_path)
+    assert info.complete and info.cell_text == open(TWO_ARM).read()
+    assert set(info.metadata) >= {"cellguard", "cellguard.files", "cellguard.summary"}
+    assert info.metadata["cellguard.summary"]["messages"] == str(len(rows))
+    assert {s.name for s in info.schemas.values()} >= {"JointState", "SimTruth"}
+    alive = {c.topic for c in info.channels.values() if c.metadata.get("kind") == "alive"}
+    assert any("/alive/gateway/" in t for t in alive) and any("/alive/sim/" in t for t in alive), alive
+
+    # B was killed: no footer, yet everything up to its last flush reads back, same bytes as A got
+    b_info = read_info(b_path)
+    assert not b_info.complete
+    b_rows = list(read_messages(b_path))
+    b_seqs, b_times, b_payloads = _cycles_by_topic(b_rows)
+    last = max(m.log_time for _, _, m in b_rows)
+    assert last >= kill_ns - 1_000_000_000, f"lost {(kill_ns - last) / 1e9:.2f} s before the kill"
+    for topic in (ur5, ur10, tr):
+        have_a, have_b = set(seqs[topic]), set(b_seqs[topic])
+        miss_a, miss_b = _missing(seqs[topic], times[topic]), _missing(b_seqs[topic], b_times[topic])
+        # a cycle one recorder lost while the other got it was the recorder's loss
+        assert not miss_a & have_b and not miss_b & have_a, (topic, sorted(miss_a & have_b), sorted(miss_b & have_a))
+        # one neither got was never sent (the publisher skipped or dropped it): rare, if ever
+        assert len((miss_a - have_b) | (miss_b - have_a)) <= 0.01 * len(have_a), (topic, sorted(miss_a | miss_b)[:20])
+        common = have_b & have_a
+        assert len(common) > 0.8 * len(b_payloads[topic])
+        assert all(b_payloads[topic][n] == payloads[topic][n] for n in common)
+
+
+def test_recorder_refuses_to_overwrite_and_bad_cell_in_one_line(spawn, tmp_path):
+    existing = tmp_path / "old.mcap"
+    existing.write_bytes(b"precious")
+    p = spawn(["record", TWO_ARM, "-o", existing])
+    assert p.p.wait(30) == 2
+    assert "exists" in p.output() and existing.read_bytes() == b"precious"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("cell: x\nrobots: 3\n")
+    q = spawn(["record", bad, "-o", tmp_path / "n.mcap"])
+    assert q.p.wait(30) == 2
+    lines = q.output().strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and "robots" in lines[0]
+    assert not (tmp_path / "n.mcap").exists()
+    if os.path.exists("/dev/full"):
+        full = spawn(["record", TWO_ARM, "-o", "/dev/full", "--force"])
+        assert full.p.wait(30) == 1
+        lines = full.output().strip().splitlines()
+        assert len(lines) == 1 and "No space left" in lines[0], lines
