@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from protocol import keys  # noqa: E402
-from protocol.messages import Closest, JointState, decode, encode  # noqa: E402
+from protocol.messages import Closest, DistanceReport, JointState, decode, encode  # noqa: E402
 from services.common.cell import load_cell  # noqa: E402
 from services.common.program import trajectory  # noqa: E402
 from services.common.zenoh_io import make_config  # noqa: E402
@@ -71,7 +71,15 @@ def main() -> int:
             got[c.robot][c.cycle] = t
             complete[c.robot] += c.complete
 
+        reports: dict[tuple[str, int], tuple[int, int]] = {}
+
+        def on_report(s):
+            t = time.perf_counter_ns()
+            rep = decode(s.payload.to_bytes(), DistanceReport)
+            reports[(rep.robot, rep.cycle)] = (t, rep.compute_ns)
+
         sub = z.declare_subscriber(keys.all_closest(cell.name), on_closest)
+        sub2 = z.declare_subscriber(keys.all_distances(cell.name), on_report)
         pubs = {r.id: z.declare_publisher(keys.joints(cell.name, r.id)) for r in cell.robots}
         time.sleep(1.0)
         trajs = {r.id: trajectory(r) for r in cell.robots}
@@ -94,12 +102,15 @@ def main() -> int:
                 time.sleep(min(d, 0.001))
         time.sleep(0.5)
         sub.undeclare()
+        sub2.undeclare()
         z.close()
     finally:
         for p in reversed(procs):  # the router last
             os.killpg(p.pid, signal.SIGTERM)
             try:
-                p.wait(10)
+                tail = p.communicate(timeout=10)[0].strip().splitlines()
+                if tail and p is not procs[0]:
+                    print("  " + tail[-1])
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
     warm = int(rate)  # skip the first second
@@ -108,6 +119,11 @@ def main() -> int:
     print(f"cell {cell.name}: {n} cycles at {rate:g} Hz; JointState published -> Closest published")
     for rid, v in lat.items():
         print(f"  {rid:6s} median {np.median(v):.3f} ms  p99 {np.percentile(v, 99):.3f} ms  ({len(v)} of {n - warm} cycles answered, {complete[rid]} complete)")
+    for rid in got:
+        w = np.array([(reports[(rid, c)][0] - sent[c]) / 1e6 for c in sent if c >= warm and (rid, c) in reports])
+        comp = np.array([reports[(rid, c)][1] / 1e6 for c in sent if c >= warm and (rid, c) in reports])
+        agg = np.array([(got[rid][c] - reports[(rid, c)][0]) / 1e6 for c in sent if c >= warm and (rid, c) in reports and c in got[rid]])
+        print(f"  {rid:6s} joints -> report median {np.median(w):.3f} ms (compute {np.median(comp):.3f} ms), report -> closest median {np.median(agg):.3f} ms")
     print(f"  both   median {np.median(both):.3f} ms  p99 {np.percentile(both, 99):.3f} ms")
     return 0
 

@@ -15,6 +15,11 @@ from services.common.program import Trajectory, motion_pose, motion_velocity, tr
 # Below this nominal tool speed (m per s of program time) the tool point is taken as still,
 # so HOLD stops at once instead of dividing by ~0.
 V_EPS = 1e-4
+# v_nom depends on tau alone, so it is kept on a grid of this step (s of program time) and
+# interpolated: braking then costs about one FK per tick instead of six (the tick must keep up
+# on a loaded 2-core host); linear interpolation of the smooth v_nom is off by ~1e-6 m/s on the UR10.
+V_GRID = 0.002
+V_GRID_MAX = 100_000  # cached grid points before the cache starts over (long looping programs)
 
 TcpSpeed = Callable[[np.ndarray, np.ndarray], float]
 
@@ -50,6 +55,7 @@ class RobotSim:
         self.hold = held
         self.s = 0.0 if held else 1.0
         self.distance: A.DistanceNotice | None = None
+        self._v_grid: dict[int, float] = {}
         self._q = traj.position(0.0)
         self._qd = np.zeros_like(self._q)
 
@@ -73,8 +79,21 @@ class RobotSim:
     def velocities(self) -> np.ndarray:
         return self._qd
 
-    def nominal_tcp_speed(self) -> float:
-        return self.tcp_speed(self._q, self.traj.velocity(self.tau))
+    def nominal_tcp_speed(self, tau: float | None = None) -> float:
+        """v_nom(tau) = |d p_tcp / d tau|, interpolated on the V_GRID grid."""
+        x = (self.tau if tau is None else tau) / V_GRID
+        k = math.floor(x)
+        f = x - k
+        return (1.0 - f) * self._v_at(k) + f * self._v_at(k + 1)
+
+    def _v_at(self, k: int) -> float:
+        v = self._v_grid.get(k)
+        if v is None:
+            if len(self._v_grid) >= V_GRID_MAX:
+                self._v_grid.clear()
+            tau = k * V_GRID
+            v = self._v_grid[k] = self.tcp_speed(self.traj.position(tau), self.traj.velocity(tau))
+        return v
 
     def step(self, dt: float) -> None:
         if self.done:
@@ -82,13 +101,7 @@ class RobotSim:
             return
         s0 = self.s
         if self.hold:
-            # Track the tool speed down at the braking deceleration: v(t+dt) = v(t) - a dt, so the
-            # tool decelerates at about brake_decel whatever the arm's posture.
-            v_nom = self.nominal_tcp_speed() if s0 > 0.0 else 0.0
-            if v_nom < V_EPS:
-                s1 = 0.0
-            else:
-                s1 = max(s0 * v_nom - self.decel * dt, 0.0) / v_nom
+            s1 = self._brake(s0, dt)
         else:
             step = self.ramp * dt
             s1 = min(s0 + step, self.target) if s0 < self.target else max(s0 - step, self.target)
@@ -102,6 +115,23 @@ class RobotSim:
             return
         self._q = self.traj.position(self.tau)
         self._qd = self.traj.velocity(self.tau) * s1
+
+    def _brake(self, s0: float, dt: float) -> float:
+        """Next s so that the tool speed s * v_nom(tau) drops by brake_decel * dt this tick."""
+        v_nom = self.nominal_tcp_speed() if s0 > 0.0 else 0.0
+        if v_nom < V_EPS:
+            return 0.0
+        v_next = max(s0 * v_nom - self.decel * dt, 0.0)
+        s1 = v_next / v_nom
+        # v_nom at the end of the tick, not at its start: the arm's own speed-up along the path
+        # would otherwise eat into the deceleration (10 % longer stops seen on the UR10).
+        for _ in range(2):
+            v1 = self.nominal_tcp_speed(self.tau + dt * 0.5 * (s0 + s1))
+            if v1 < V_EPS:
+                return 0.0
+            s1 = v_next / v1
+        # Never faster during a stop, even where the path itself slows the tool down.
+        return min(s1, s0)
 
     def joints(self) -> A.RobotJoints:
         return A.RobotJoints(

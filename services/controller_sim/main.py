@@ -52,7 +52,7 @@ def _log(msg: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from protocol import keys
     from services.common.cell import CellError, load_cell
-    from services.common.zenoh_io import Outbox, open_session
+    from services.common.zenoh_io import Outbox, instance_id, open_session
     from services.controller_sim.core import ControllerSim
     from services.controller_sim.server import LineServer
 
@@ -76,13 +76,9 @@ def run(args: argparse.Namespace) -> int:
     # select() takes microsecond timeouts; epoll's are milliseconds, too coarse for a 2 ms tick.
     sel = selectors.SelectSelector()
     server = LineServer(sel, sim.handle_line, _log)
-    try:
-        host, port = server.listen(args.host, args.port)
-    except OSError as exc:
-        print(f"error: sim cannot listen on {args.host}:{args.port}: {exc.strerror or exc}", file=sys.stderr, flush=True)
-        return 1
     session = open_session(args)
     out = Outbox(session)
+    token = session.liveliness().declare_token(keys.alive(cell.name, "sim", instance_id()))
     truth_key = keys.sim_truth(cell.name)
     pose_keys = {o.id: keys.obstacle_pose(cell.name, o.id) for o in sim.dynamic}
     play_obstacles = bool(pose_keys) and not args.no_obstacles
@@ -92,6 +88,15 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.append(True))
 
+    # Listen only once everything else is up: a client connecting earlier would wait unanswered
+    # and could time out (a gateway reconnecting to a restarted controller does exactly that).
+    try:
+        host, port = server.listen(args.host, args.port)
+    except OSError as exc:
+        print(f"error: sim cannot listen on {args.host}:{args.port}: {exc.strerror or exc}", file=sys.stderr, flush=True)
+        token.undeclare()
+        session.close()
+        return 1
     now = clock()
     sim.start_ns = sim.time_ns = now
     next_pose = now
@@ -121,8 +126,13 @@ def run(args: argparse.Namespace) -> int:
             timeout = min(max(wake - clock(), 0) / 1e9, 0.05)
             for key, mask in sel.select(timeout):
                 key.data.on_event(key, mask)
+            server.expire(time.monotonic())
     finally:
         server.close()
+        try:
+            token.undeclare()
+        except Exception:
+            pass
         out.close()
         session.close()
     return 0

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from protocol import ascii as A
 from protocol import keys
@@ -46,7 +46,6 @@ class _Robot:
     id: str
     joints: int
     latest: Override | None = None  # newest accepted override
-    arrival_ns: int = 0  # gateway clock when it arrived
     last_cycle: int = -1  # highest accepted override cycle: anything older is stale
     sent_hold: bool | None = None  # what the controller was last told; None = unknown
     sent_percent: float | None = None
@@ -97,6 +96,7 @@ class Gateway:
         self.rejected_total = 0
         self.polls = 0
         self.skipped_polls = 0
+        self.poll_rtts: deque[int] = deque(maxlen=20_000)  # JPOS? sent -> JPOS received, ns
 
     # --- connection ------------------------------------------------------------
 
@@ -141,11 +141,16 @@ class Gateway:
 
     # --- polling ---------------------------------------------------------------
 
+    @property
+    def polling(self) -> bool:
+        """A JPOS? is waiting for its answer."""
+        return any(p.verb == "JPOS?" for p in self.pending)
+
     def poll(self, now_ns: int) -> A.JointRequest | None:
         """The JPOS? request for this cycle, or None while the previous poll is still unanswered."""
         if not self.connected:
             return None
-        if any(p.verb == "JPOS?" for p in self.pending):
+        if self.polling:
             self.skipped_polls += 1
             return None
         req = A.JointRequest(self._next_seq())
@@ -168,6 +173,7 @@ class Gateway:
             return LineResult(fault=f"reply with seq {reply.seq} while waiting for {head.seq}")
         self.pending.popleft()
         if head.verb == "JPOS?":
+            self.poll_rtts.append(now_ns - head.sent_ns)
             if isinstance(reply, A.JointReply):
                 return self._joints(reply, now_ns)
             if isinstance(reply, A.ErrorReply):
@@ -268,7 +274,6 @@ class Gateway:
             newest = max(r.last_cycle, self.min_cycle - 1)
             return self._reject("stale", robot, f"override for cycle {ov.cycle} after cycle {newest}")
         r.latest = ov
-        r.arrival_ns = now_ns
         r.last_cycle = ov.cycle
         return None
 
@@ -288,7 +293,7 @@ class Gateway:
             if self.cycle < r.retry_cycle:
                 continue
             ov = r.latest if r.latest is not None and r.latest.cycle >= self.min_cycle else None
-            if ov is not None and ov.cycle >= self.cycle - self.deadline_cycles and now_ns - r.arrival_ns <= self.deadline_ns:
+            if ov is not None and self._fresh(ov, now_ns):
                 hold, percent, reason, ov_cycle = ov.hold, 0.0 if ov.hold else ov.value * 100.0, "override", ov.cycle
             else:
                 if ov is None:
@@ -310,6 +315,12 @@ class Gateway:
                 out += self._command(r, (A.OverrideCommand(0, r.id, percent),), percent / 100.0, False, reason, ov_cycle, now_ns)
         return out
 
+    def _fresh(self, ov: Override, now_ns: int) -> bool:
+        # Recent enough in cycles, and its joints are recent enough in time: when polling slows
+        # down, cycles alone would let an old decision stand (it also implies a recent arrival).
+        basis = self.received.get(ov.cycle)
+        return ov.cycle >= self.cycle - self.deadline_cycles and basis is not None and now_ns - basis <= self.deadline_ns
+
     def _command(self, r: _Robot, reqs, value: float, hold: bool, reason: str, ov_cycle: int, now_ns: int) -> list[A.Request]:
         received = self.received.get(ov_cycle) if ov_cycle >= 0 else None
         c = Command(
@@ -325,7 +336,7 @@ class Gateway:
         )
         out = []
         for q in reqs:
-            q = type(q)(self._next_seq(), *[getattr(q, f) for f in q.__dataclass_fields__ if f != "seq"])
+            q = replace(q, seq=self._next_seq())
             out.append(q)
             self.pending.append(_Pending(q.seq, _verb(q), now_ns, c))
         c.requests = tuple(out)
@@ -353,6 +364,19 @@ class Gateway:
             rejected=self.rejected_total,
         )
 
+    def summary(self) -> str:
+        """One line of totals for the log when the gateway stops."""
+        rtts = sorted(self.poll_rtts)
+        if rtts:
+            p50, p99 = rtts[len(rtts) // 2] / 1e6, rtts[min(len(rtts) - 1, int(len(rtts) * 0.99))] / 1e6
+            rtt = f"poll rtt p50 {p50:.3f} ms p99 {p99:.3f} ms over the last {len(rtts)}"
+        else:
+            rtt = "no poll answered"
+        return (
+            f"{self.cycle + 1} cycles, {self.polls} polls, {self.skipped_polls} skipped, {rtt}; "
+            f"{self.connections} connections; {self.rejected_total} overrides rejected"
+        )
+
     @staticmethod
     def _forget_sent(r: _Robot) -> None:
         r.sent_hold = r.sent_percent = None
@@ -362,15 +386,18 @@ class Gateway:
         return self.seq
 
 
+_VERBS = {
+    A.JointRequest: "JPOS?",
+    A.OverrideCommand: "OVR",
+    A.HoldCommand: "HOLD",
+    A.ResumeCommand: "RESUME",
+    A.DistanceNotice: "DIST",
+    A.Ping: "PING",
+}
+
+
 def _verb(req: A.Request) -> str:
-    return {
-        A.JointRequest: "JPOS?",
-        A.OverrideCommand: "OVR",
-        A.HoldCommand: "HOLD",
-        A.ResumeCommand: "RESUME",
-        A.DistanceNotice: "DIST",
-        A.Ping: "PING",
-    }[type(req)]
+    return _VERBS[type(req)]
 
 
 class LogLimiter:

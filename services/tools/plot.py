@@ -21,9 +21,10 @@ def series(path: str) -> dict:
 
     out: dict = defaultdict(lambda: {"closest": [], "override": [], "applied": []})
     cell = None
-    for topic, log_ns, data in read_messages(path):
+    for _schema, channel, message in read_messages(path):
+        data = message.data
         try:
-            k = keys.parse(topic)
+            k = keys.parse(channel.topic)
         except ProtocolError:
             continue
         cell = cell or k.cell

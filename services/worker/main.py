@@ -57,6 +57,7 @@ def run(args) -> int:
     log = RateLimitedLog(f"worker {args.robot}/{worker.shard}")
     print(f"worker {args.robot} shard {worker.shard} ready: {len(worker.links)} links", flush=True)
     reports = 0
+    held: list[tuple[int, int]] = []  # (own joints received -> report published, compute) per report
     try:
         wait = 0.2
         while not stop.is_set():
@@ -76,8 +77,11 @@ def run(args) -> int:
                 item = inbox.get_nowait()
             now = time.monotonic_ns()
             if worker.ready(now):
-                out.put(key, worker.compute(time.perf_counter_ns))
+                t_in = worker.state.own_arrival_ns
+                rep = worker.compute(time.perf_counter_ns)
+                out.put(key, rep)
                 reports += 1
+                held.append((time.monotonic_ns() - t_in, rep.compute_ns))
                 wait = 0.2
             elif worker.ready(None):
                 wait = max(worker.wait_left_ns(now) / 1e9, 0.0001)  # waiting for the other robots' joints
@@ -88,5 +92,12 @@ def run(args) -> int:
         out.close()
         token.undeclare()
         session.close()
-    print(f"worker {args.robot}/{worker.shard}: {reports} reports, {worker.state.rejected} inputs refused", flush=True)
+    timing = ""
+    if held:
+        import numpy as np
+
+        a = np.array(held[len(held) // 10:] or held, dtype=float) / 1e6
+        timing = (f"; in the worker p50 {np.median(a[:, 0]):.2f} ms p99 {np.percentile(a[:, 0], 99):.2f} ms"
+                  f" (compute p50 {np.median(a[:, 1]):.2f} ms)")
+    print(f"worker {args.robot}/{worker.shard}: {reports} reports, {worker.state.rejected} inputs refused{timing}", flush=True)
     return 0
