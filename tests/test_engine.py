@@ -132,6 +132,25 @@ def test_disabled_obstacle_is_ignored(panel):
 
 
 def test_repeated_query_is_deterministic(two_arm):
-    a = two_arm.query("ur5").as_json()
-    b = two_arm.query("ur5").as_json()
-    assert a == b
+    fresh = Scene(two_arm.cell)
+    rng = np.random.default_rng(21)
+    for _ in range(3):
+        for r in two_arm.cell.robots:
+            q = random_q(r, rng)
+            two_arm.set_robot(r.id, q)
+            fresh.set_robot(r.id, q)
+        assert two_arm.query("ur5").as_json() == fresh.query("ur5").as_json()
+
+
+def test_unchanged_scene_returns_the_same_answer_and_a_move_recomputes(two_arm):
+    r = two_arm.cell.robot("ur5")
+    two_arm.set_robot("ur5", r.program.waypoints[1].q)
+    first = two_arm.query("ur5")
+    two_arm.set_robot("ur5", r.program.waypoints[1].q)  # bit-identical: still valid
+    assert two_arm.query("ur5") is first
+    q = list(r.program.waypoints[1].q)
+    q[0] += 1e-3
+    two_arm.set_robot("ur5", q)
+    moved = two_arm.query("ur5")
+    assert moved is not first
+    assert abs(moved.distance - two_arm.exhaustive("ur5").distance) <= TOL

@@ -17,7 +17,7 @@ JOINTS, POSE, REPORT = 0, 1, 2
 def add_arguments(p) -> None:
     p.add_argument("cell", metavar="CELL", help="cell file, or with --cell-from-network the cell's name")
     p.add_argument("--deadline-ms", type=float, default=None, metavar="MS",
-                   help="wait this long for all shards of a cycle before publishing it incomplete (default: 2 cycles of the cell rate)")
+                   help="wait this long for all shards of a cycle before publishing it incomplete (default: 4 cycles of the cell rate)")
     p.add_argument("--cell-from-network", action="store_true", help="fetch the cell from the cellguard/<cell>/cell queryable")
     add_zenoh_arguments(p)
 
@@ -39,7 +39,8 @@ def run(args) -> int:
         if session is not None:
             session.close()
         return 2
-    deadline_s = (args.deadline_ms / 1000.0) if args.deadline_ms else 2.0 / cell.rate_hz
+    # Four cycles: a worker that skips a cycle (it always works on the newest) still lands in time.
+    deadline_s = (args.deadline_ms / 1000.0) if args.deadline_ms else 4.0 / cell.rate_hz
     if not deadline_s > 0:
         print("error: --deadline-ms must be > 0", file=sys.stderr)
         return 2

@@ -435,6 +435,9 @@ class Scene:
 
     def __init__(self, cell: Cell, models: dict[str, RobotModel] | None = None):
         self.cell = cell
+        self._gen = 0  # bumped whenever a pose or an enabled flag changes
+        self._answers: dict = {}  # (robot, links) -> (generation, QueryResult)
+        self._obstacle_pose: dict[str, bytes] = {}
         self.models = models or {r.id: RobotModel(r) for r in cell.robots}
         self.whole: dict[str, Body] = {}  # name -> the body of a whole mesh (a link, the tool, an obstacle)
         self._cache: dict[tuple[int, int], tuple] = {}
@@ -478,6 +481,7 @@ class Scene:
             qt = tuple(map(float, q))
         except (TypeError, ValueError):
             qt = None
+        self._gen += 1  # (undone below when the joints are bit-identical to the last ones)
         if fk is None or qt is None or len(qt) != len(m.joint_names) or not all(map(math.isfinite, qt)):
             T = m.fk(q)  # the model's own checks raise on a malformed q
             for ln in m.links:
@@ -485,6 +489,7 @@ class Scene:
             self._q.pop(rid, None)
             return
         if self._q.get(rid) == qt:
+            self._gen -= 1
             return  # the same joint values give the same poses
         T = fk(qt)
         for b in self._link_bodies[rid]:
@@ -492,15 +497,23 @@ class Scene:
         self._q[rid] = qt
 
     def set_obstacle(self, oid: str, T: np.ndarray) -> None:
-        self.whole[f"obstacle:{oid}"].set_pose(np.asarray(T, dtype=float))
+        T = np.asarray(T, dtype=float)
+        key = T.tobytes()
+        if self._obstacle_pose.get(oid) == key:
+            return  # unchanged: keep the cached answers
+        self._obstacle_pose[oid] = key
+        self._gen += 1
+        self.whole[f"obstacle:{oid}"].set_pose(T)
 
     def set_enabled_robot(self, rid: str, on: bool) -> None:
         """Enable or disable every link of a robot (a robot whose joints are unknown is left out and reported)."""
         for ln in self.models[rid].links:
-            self.enabled[f"{rid}:{ln}"] = on
+            self.set_enabled(f"{rid}:{ln}", on)
 
     def set_enabled(self, name: str, on: bool) -> None:
         """Disable a body (e.g. an obstacle whose pose is unknown) so queries ignore it."""
+        if self.enabled.get(name) != on:
+            self._gen += 1
         self.enabled[name] = on
 
     def others(self, rid: str) -> list[Body]:
@@ -517,7 +530,20 @@ class Scene:
         return [self.whole[f"{rid}:{ln}"] for ln in self.models[rid].links if ln in set(links)]
 
     def query(self, rid: str, links=None) -> QueryResult:
-        """Exact per-link minima of robot ``rid`` (optionally a subset of its links) against all other bodies."""
+        """Exact per-link minima of robot ``rid`` (optionally a subset of its links) against all other bodies.
+
+        Nothing moved since the last query of the same links (robots held, obstacles still):
+        the same inputs give the same answer, which is returned again.
+        """
+        ckey = (rid, None if links is None else tuple(links))
+        hit = self._answers.get(ckey)
+        if hit is not None and hit[0] == self._gen:
+            return hit[1]
+        res = self._query(rid, links)
+        self._answers[ckey] = (self._gen, res)
+        return res
+
+    def _query(self, rid: str, links=None) -> QueryResult:
         own, others = self.own(rid, links), self.others(rid)
         if not others:
             raise ValueError(f"robot {rid}: nothing else in the cell to measure against")

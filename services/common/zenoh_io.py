@@ -110,9 +110,17 @@ class Inbox:
         self._subs = []
         self._Empty = queue.Empty
 
-    def subscribe(self, key: str, tag) -> None:
+    def subscribe(self, key: str, tag, stamp: bool = False) -> None:
+        """Queue samples of ``key`` as (tag, sample), or with ``stamp`` as (tag, sample, wall-clock ns at arrival)."""
         put = self._q.put
-        self._subs.append(self.session.declare_subscriber(key, lambda s, tag=tag: put((tag, s))))
+        if stamp:
+            import time
+
+            now = time.time_ns
+            cb = lambda s, tag=tag: put((tag, s, now()))  # noqa: E731
+        else:
+            cb = lambda s, tag=tag: put((tag, s))  # noqa: E731
+        self._subs.append(self.session.declare_subscriber(key, cb))
 
     def get(self, timeout: float):
         """(tag, sample) or None after ``timeout`` seconds."""

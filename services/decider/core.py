@@ -128,7 +128,7 @@ class Decider:
     otherwise (receding, or clear of the zone) it recovers by recovery (^(dt/t_ref)) up to 1.
     A latched HOLD is released, to restart_value, when d > d_min + hysteresis and not approaching
     (if policy.auto_resume; else only by resume()). Incomplete, stale or missing input -> HOLD
-    ("incomplete" / "stale" / "deadline"), released by the next good input on the same condition.
+    ("incomplete" / "stale" / "deadline"), released by the next good input with d > d_min.
 
     Determinism: no clock, no randomness; robots are kept in cell order and every float comes from the
     same operations on the same inputs, so the same sequence of calls gives bit-identical Overrides.
@@ -245,9 +245,10 @@ class Decider:
                 if r.hold_kind == "distance":
                     release = self.spec.auto_resume and clear_of_min and not approaching
                 else:
-                    # A HOLD for bad or missing data ends with good data, like the d_min latch with
-                    # auto-resume; outside the warning zone approaching does not matter (eq. (1) keeps it).
-                    release = clear_of_min and (not approaching or d >= d_max)
+                    # A HOLD for bad or missing data ends with good data above d_min: it restarts low and
+                    # eq. (1) slows it further if it approaches. Asking for the hysteresis here would leave
+                    # a robot that was held for a late message in the zone stuck for good.
+                    release = d > d_min
                 if release:
                     r.hold_kind = None
                     r.value = self.restart_value

@@ -10,17 +10,17 @@ import time
 from services.common.zenoh_io import add_zenoh_arguments
 from services.decider.core import APPROACH, DEADBAND, LAWS, POLICIES
 
-POLL_S = 0.001  # longest the loop sleeps with nothing to read: bounds added latency (0.5 ms mean) and deadline jitter
-CLOSEST_QUEUE = 256  # Zenoh ring: when the decider falls behind the oldest Closest goes first
-RESUME_QUEUE = 16
+WAKE_S = 0.002  # longest the loop waits with nothing to read: bounds the jitter of deadline HOLDs
 BATCH = 64  # samples handled before the deadlines are checked again
+CLOSEST, RESUME, JOINTS = range(3)
 LOG_INTERVAL_NS = 5_000_000_000
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("cell", metavar="CELL", help="cell file (YAML)")
-    p.add_argument("--policy", choices=POLICIES, help="warning zone: constant (1), adaptive (2, braking distance) or "
-                   "adaptive_paper (2 as printed, reproduction only); default: the cell's policy.kind")
+    p.add_argument("--policy", choices=POLICIES + ("off",), help="warning zone: constant (1), adaptive (2, braking distance) or "
+                   "adaptive_paper (2 as printed, reproduction only); off: no avoidance, every cycle's joints answered with "
+                   "100 %% (measuring runs only); default: the cell's policy.kind")
     p.add_argument("--law", choices=LAWS, help="override law; default: the cell's policy.law")
     p.add_argument("--approach", choices=APPROACH, default="own",
                    help="approaching = own link closes the gap (default, the paper's) or the gap closes at all (relative)")
@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     from protocol.errors import ProtocolError
     from protocol.messages import Closest, decode
     from services.common.cell import CellError, load_cell
-    from services.common.zenoh_io import Outbox, instance_id, open_session
+    from services.common.zenoh_io import Inbox, Outbox, instance_id, open_session
     from services.decider.core import Decider
     from protocol.messages import Resume
 
@@ -95,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
     except CellError as exc:
         _err(f"error: {exc}")
         return 2
+    if args.policy == "off":
+        return _run_off(args, cell)
     try:
         core = Decider(cell, args.policy, args.law, approach=args.approach, deadband=args.deadband,
                        deadline_s=args.deadline, max_age_s=args.max_age)
@@ -111,8 +113,9 @@ def run(args: argparse.Namespace) -> int:
     session = open_session(args)
     out = Outbox(session)
     token = session.liveliness().declare_token(keys.alive(cell.name, "decider", instance_id()))
-    sub = session.declare_subscriber(keys.all_closest(cell.name), zenoh.handlers.RingChannel(CLOSEST_QUEUE))
-    rsub = session.declare_subscriber(keys.all_resume(cell.name), zenoh.handlers.RingChannel(RESUME_QUEUE))
+    inbox = Inbox(session)
+    inbox.subscribe(keys.all_closest(cell.name), CLOSEST)
+    inbox.subscribe(keys.all_resume(cell.name), RESUME)
     override_keys = {r: keys.override(cell.name, r) for r in core.robots}
     core.start_ns = clock()
 
@@ -173,27 +176,65 @@ def run(args: argparse.Namespace) -> int:
           f"deadline {core.deadline_s:g} s, robots {', '.join(core.robots)}", flush=True)
     try:
         while not stop:
-            busy = False
-            for _ in range(BATCH):
-                sample = sub.try_recv()
-                if sample is None:
-                    break
-                busy = True
-                on_closest(sample)
-            while (sample := rsub.try_recv()) is not None:
-                busy = True
-                on_resume(sample)
+            # Wake on each sample (no polling delay), and at least every WAKE_S for the deadlines.
+            item = inbox.get(WAKE_S)
+            n = 0
+            while item is not None and n < BATCH:
+                tag, sample = item
+                (on_closest if tag == CLOSEST else on_resume)(sample)
+                n += 1
+                item = inbox.get_nowait() if n < BATCH else None
             publish(core.tick(clock()))
-            if not busy:
-                time.sleep(POLL_S)
     finally:
         if rejected:
             _err("decider: rejected " + ", ".join(f"{n} {kind}" for kind, n in sorted(rejected.items())))
-        for thing in (token, sub, rsub):
+        inbox.close()
+        for thing in (token,):
             try:
                 thing.undeclare()
             except Exception:
                 pass
+        out.close()
+        session.close()
+    return 0
+
+
+def _run_off(args, cell) -> int:
+    """No avoidance: answer every cycle's joints with 100 %, so the gateway's deadline keeps the link honest
+    while the distances are only measured (runs that show what happens without cellguard)."""
+    from protocol import keys
+    from protocol.errors import ProtocolError
+    from protocol.messages import JointState, Override, decode
+    from services.common.zenoh_io import Inbox, Outbox, instance_id, open_session
+
+    session = open_session(args)
+    out = Outbox(session)
+    token = session.liveliness().declare_token(keys.alive(cell.name, "decider", instance_id()))
+    inbox = Inbox(session)
+    inbox.subscribe(keys.all_joints(cell.name), JOINTS)
+    stop = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.append(True))
+    robots = {r.id: keys.override(cell.name, r.id) for r in cell.robots}
+    p = cell.policy
+    print(f"decider ready: cell {cell.name}, policy off (no avoidance), robots {', '.join(robots)}", flush=True)
+    try:
+        while not stop:
+            item = inbox.get(0.2)
+            while item is not None:
+                _, sample = item
+                try:
+                    js = decode(sample.payload.to_bytes(), JointState)
+                except ProtocolError:
+                    js = None
+                if js is not None and js.robot in robots and js.cell == cell.name:
+                    out.put(robots[js.robot], Override(cell=cell.name, robot=js.robot, cycle=js.cycle, stamp_ns=time.time_ns(), value=1.0,
+                                                       hold=False, policy="off", law="none", distance=p.d_max, d_min=p.d_min,
+                                                       d_max=p.d_max, approaching=False, reason="clear"))
+                item = inbox.get_nowait()
+    finally:
+        inbox.close()
+        token.undeclare()
         out.close()
         session.close()
     return 0

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.messages import ControllerCommand, JointState, Override, SimTruth
+from protocol.messages import Closest, ControllerCommand, JointState, Override, SimTruth
 from services.common.cell import Cell, quat_matrix
 
 
@@ -32,7 +32,9 @@ class RunLog:
     cell: Cell
     robots: dict[str, RobotStatus] = field(default_factory=dict)
     truth: list = field(default_factory=list)  # (stamp_ns, joints per robot, obstacle poses)
-    latencies_ns: list = field(default_factory=list)
+    latencies_ns: list = field(default_factory=list)  # per Override: its arrival - the gateway's receipt of its cycle's joints
+    command_latencies_ns: list = field(default_factory=list)  # per command the gateway sent: sent - joints received
+    received: dict = field(default_factory=dict)  # cycle -> received_ns of its joints
     cycles: set = field(default_factory=set)
     first_cycle: int | None = None
     last_cycle: int | None = None
@@ -47,24 +49,36 @@ class RunLog:
         self.first_cycle = m.cycle if self.first_cycle is None else min(self.first_cycle, m.cycle)
         self.last_cycle = m.cycle if self.last_cycle is None else max(self.last_cycle, m.cycle)
         self.cycles.add(m.cycle)
+        self.received.setdefault(m.cycle, m.received_ns)
+        if len(self.received) > 4096:
+            for c in sorted(self.received)[:1024]:
+                del self.received[c]
         r.state, r.override_applied = m.state, m.override
         if m.state in ("RUN", "STOPPING", "HOLD") and r.run_ns is None and m.state == "RUN":
             r.run_ns = m.stamp_ns
         if m.state == "DONE" and r.done_ns is None:
             r.done_ns = m.stamp_ns
 
-    def on_override(self, m: Override) -> None:
+    def on_override(self, m: Override, arrival_ns: int | None = None) -> None:
         r = self.robots.get(m.robot)
         if r is None:
             return
+        got = self.received.get(m.cycle)
+        if arrival_ns is not None and got is not None and m.reason not in ("deadline", "command"):
+            self.latencies_ns.append(arrival_ns - got)
         if m.hold and not r.hold:
             r.holds += 1
-        r.hold, r.decided, r.distance, r.reason = m.hold, m.value, m.distance, m.reason
+        r.hold, r.decided, r.reason = m.hold, m.value, m.reason
         r.min_override = min(r.min_override, m.value)
 
     def on_command(self, m: ControllerCommand) -> None:
         if m.override_cycle >= 0 and m.latency_ns > 0:
-            self.latencies_ns.append(m.latency_ns)
+            self.command_latencies_ns.append(m.latency_ns)
+
+    def on_closest(self, m: Closest) -> None:
+        r = self.robots.get(m.robot)
+        if r is not None:
+            r.distance = m.distance
 
     def on_truth(self, m: SimTruth) -> None:
         poses = {}

@@ -117,7 +117,7 @@ def _run(cell, args, logdir: Path, out) -> dict:
 
     from protocol import keys
     from protocol.errors import ProtocolError
-    from protocol.messages import ControllerCommand, JointState, Override, SimTruth, decode
+    from protocol.messages import Closest, ControllerCommand, JointState, Override, SimTruth, decode
     from services.common.cellshare import serve
     from services.common.zenoh_io import Inbox, make_config
     from services.launcher.core import RunLog
@@ -135,12 +135,15 @@ def _run(cell, args, logdir: Path, out) -> dict:
     log = RunLog(cell)
     queryable = serve(session, cell)
     inbox = Inbox(session)
-    J, O, C, T = range(4)
-    inbox.subscribe(keys.all_joints(cell.name), J)
-    inbox.subscribe(keys.all_overrides(cell.name), O)
-    inbox.subscribe(keys.all_commands(cell.name), C)
-    inbox.subscribe(keys.sim_truth(cell.name), T)
-    types = {J: (JointState, log.on_joints), O: (Override, log.on_override), C: (ControllerCommand, log.on_command), T: (SimTruth, log.on_truth)}
+    J, O, C, T, K = range(5)
+    inbox.subscribe(keys.all_joints(cell.name), J, stamp=True)
+    # the arrival time of an Override here stands for its arrival at the gateway (same host, same clock)
+    inbox.subscribe(keys.all_overrides(cell.name), O, stamp=True)
+    inbox.subscribe(keys.all_commands(cell.name), C, stamp=True)
+    inbox.subscribe(keys.sim_truth(cell.name), T, stamp=True)
+    inbox.subscribe(keys.all_closest(cell.name), K, stamp=True)
+    types = {J: (JointState, log.on_joints), O: (Override, log.on_override), C: (ControllerCommand, log.on_command),
+             T: (SimTruth, log.on_truth), K: (Closest, log.on_closest)}
     z = ["--connect", args.listen]
     cellfile = str(Path(cell.path))
 
@@ -187,12 +190,17 @@ def _run(cell, args, logdir: Path, out) -> dict:
         while True:
             item = inbox.get(0.05)
             while item is not None:
-                tag, sample = item
+                tag, sample, arrival = item
                 cls, fold = types[tag]
                 try:
-                    fold(decode(sample.payload.to_bytes(), cls))
+                    msg = decode(sample.payload.to_bytes(), cls)
                 except ProtocolError:
-                    pass
+                    msg = None
+                if msg is not None:
+                    if tag == O:
+                        fold(msg, arrival)
+                    else:
+                        fold(msg)
                 item = inbox.get_nowait()
             now = time.monotonic()
             for c in children:
