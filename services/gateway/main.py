@@ -12,7 +12,7 @@ import time
 
 from services.common.zenoh_io import add_zenoh_arguments
 
-ZENOH_POLL_S = 0.0005  # longest the loop sleeps before draining the override channel again
+IDLE_WAKE_S = 0.01  # longest the loop sleeps with nothing due (deadlines, reconnects are checked then)
 BACKOFF_MIN_S = 0.05
 BACKOFF_MAX_S = 1.0
 CONNECT_TIMEOUT_S = 1.0
@@ -186,7 +186,23 @@ def run(args: argparse.Namespace) -> int:
     session = open_session(args)
     out = Outbox(session)
     token = session.liveliness().declare_token(keys.alive(cell.name, "gateway", instance_id()))
-    sub = session.declare_subscriber(keys.all_overrides(cell.name), zenoh.handlers.RingChannel(OVERRIDE_QUEUE))
+    # Overrides are queued by the Zenoh callback, which also wakes the select() below through a
+    # socket pair: the loop sleeps until a reply, an override or the next poll, never polls.
+    from collections import deque
+
+    inbox: deque = deque(maxlen=OVERRIDE_QUEUE)
+    wake_r, wake_w = socket.socketpair()
+    wake_r.setblocking(False)
+    wake_w.setblocking(False)
+
+    def on_override(sample) -> None:
+        inbox.append((str(sample.key_expr), sample.payload.to_bytes()))
+        try:
+            wake_w.send(b"\0")
+        except (BlockingIOError, OSError):
+            pass  # already awake (the pair's buffer is full of wake-ups)
+
+    sub = session.declare_subscriber(keys.all_overrides(cell.name), on_override)
     joint_keys = {r.id: keys.joints(cell.name, r.id) for r in cell.robots}
     command_keys = {r.id: keys.command(cell.name, r.id) for r in cell.robots}
 
@@ -202,6 +218,7 @@ def run(args: argparse.Namespace) -> int:
 
     # select() takes microsecond timeouts; epoll's are milliseconds, too coarse for a 4 ms cycle.
     sel = selectors.SelectSelector()
+    sel.register(wake_r, selectors.EVENT_READ, "wake")
     link = ControllerLink(sel, *args.controller)
     limiter = LogLimiter()
     backoff = BACKOFF_MIN_S
@@ -267,11 +284,18 @@ def run(args: argparse.Namespace) -> int:
                     next_poll = now + period_ns  # slots long past are dropped, never bunched up
 
             if link.state == link.UP and not core.polling:
-                timeout = min(max(next_poll - clock(), 0) / 1e9, ZENOH_POLL_S)
+                timeout = min(max(next_poll - clock(), 0) / 1e9, IDLE_WAKE_S)
             else:
-                timeout = ZENOH_POLL_S
+                timeout = IDLE_WAKE_S
             for key, mask in sel.select(timeout):
                 now = clock()
+                if key.data == "wake":
+                    try:
+                        while wake_r.recv(4096):
+                            pass
+                    except (BlockingIOError, OSError):
+                        pass
+                    continue
                 if link.state == link.CONNECTING:
                     err = link.finish_connect()
                     if err:
@@ -314,11 +338,9 @@ def run(args: argparse.Namespace) -> int:
                         drop(err, now)
 
             now = clock()
-            while True:
-                sample = sub.try_recv()
-                if sample is None:
-                    break
-                rej = core.offer(str(sample.key_expr), sample.payload.to_bytes(), now)
+            while inbox:
+                key_expr, payload = inbox.popleft()
+                rej = core.offer(key_expr, payload, now)
                 if rej is not None:
                     msg = limiter.line("reject-" + rej.kind, f"gateway rejected an override ({rej.kind}): {rej.message}", now)
                     if msg:
