@@ -2,7 +2,7 @@
 # 1.47 x 1.87 m panel whose face is 0.45 m from the arm's base. A clamp on the panel swings in
 # over the seam while the torch runs along it (its motion is played by the simulator).
 cell: panel
-rate_hz: 250
+rate_hz: 100
 max_pose_age_s: 0.1
 robots:
   - id: xarm7
@@ -43,6 +43,7 @@ obstacles:
         - {xyz: [0.42, 0.0, 0.85], t: 5.5}
 policy:
   kind: constant
+  law: linear  # see cells/two_arm.yaml
   d_min: 0.02
   d_max: 0.45
   d_bar: 0.3

@@ -2,7 +2,7 @@
 # close to each other and to a static block whose nearest face is 0.41 m from the UR5 base
 # axis and 0.64 m from the UR10 base axis (bases 1 m apart, the block off to +y).
 cell: two_arm
-rate_hz: 250
+rate_hz: 100
 max_pose_age_s: 0.1
 robots:
   - id: ur5
@@ -18,9 +18,10 @@ robots:
       loop: false
       waypoints:
         - {q: [-2.6, -1.6, 1.4, -1.37, -1.57, 0.0]}
-        - {q: [-0.846, -1.22, 1.318, -1.669, -1.57, 0.0], t: 2.6}
-        - {q: [-0.846, -1.22, 1.318, -1.669, -1.57, 0.0], t: 3.0}
-        - {q: [-2.6, -1.6, 1.4, -1.37, -1.57, 0.0], t: 5.4}
+        - {q: [-2.6, -1.6, 1.4, -1.37, -1.57, 0.0], t: 3.0}
+        - {q: [-0.846, -1.22, 1.318, -1.669, -1.57, 0.0], t: 4.0}
+        - {q: [-0.846, -1.22, 1.318, -1.669, -1.57, 0.0], t: 4.4}
+        - {q: [-2.6, -1.6, 1.4, -1.37, -1.57, 0.0], t: 6.6}
   - id: ur10
     urdf: package://example-robot-data/robots/ur_description/urdf/ur10_robot.urdf
     base: {xyz: [1.0, 0.0, 0.0], rpy: [0.0, 0.0, 3.141592653589793]}
@@ -35,8 +36,8 @@ robots:
       waypoints:
         - {q: [2.2, -1.6, 1.4, -1.37, -1.57, 0.0]}
         - {q: [0.416, -1.555, 2.085, -2.101, -1.57, 0.0], t: 2.0}
-        - {q: [0.416, -1.555, 2.085, -2.101, -1.57, 0.0], t: 2.4}
-        - {q: [2.2, -1.6, 1.4, -1.37, -1.57, 0.0], t: 4.4}
+        - {q: [0.416, -1.555, 2.085, -2.101, -1.57, 0.0], t: 4.0}
+        - {q: [2.2, -1.6, 1.4, -1.37, -1.57, 0.0], t: 6.0}
 obstacles:
   - id: block
     shape: box
@@ -45,6 +46,10 @@ obstacles:
     dynamic: false
 policy:
   kind: constant
+  # eq. (1) literally (law rate_independent or paper) shrinks the override geometrically while a
+  # link approaches inside d_max, so a robot that has to pass closer than d_max creeps at the
+  # approach deadband; the linear law scales the speed with the gap instead.
+  law: linear
   d_min: 0.02
   d_max: 0.45
   d_bar: 0.3

@@ -526,3 +526,26 @@ def test_the_same_inputs_give_bit_identical_overrides(cell):
     assert len(a) > 1000 and a == b
     reasons = {msgspec.json.decode(x)["reason"] for x in a}
     assert reasons >= {"warning", "receding", "clear", "incomplete", "deadline"}
+
+
+def test_good_data_after_a_fault_never_restores_more_than_before(cell):
+    """A robot slowed to a crawl, then held for an incomplete cycle, comes back at its crawl, not at the restart value."""
+    dec = Decider(cell, "constant", "rate_independent", start_ns=0)
+    t = 0
+    base = dict(cell=cell.name, robot="ur5", link="tool", other="ur10:tool", point=(0.0, 0.0, 0.0), other_point=(0.2, 0.0, 0.0),
+                other_velocity=(0.0, 0.0, 0.0), link_accel=0.0, link_jerk=0.0, missing=())
+    value = None
+    for cycle in range(1, 40):
+        t += 4_000_000
+        c = Closest(**base, cycle=cycle, stamp_ns=t, distance=0.2, point_velocity=(0.2, 0.0, 0.0), approach_speed=0.2,
+                    link_speed=0.2, complete=True)
+        value = dec.on_closest(c, t)[0].value
+    assert value < 0.01  # approaching inside the zone: slowed right down
+    t += 4_000_000
+    held = dec.on_closest(Closest(**{**base, "missing": ("0of1",)}, cycle=40, stamp_ns=t, distance=0.0, point_velocity=(0.0, 0.0, 0.0),
+                                  approach_speed=0.0, link_speed=0.0, complete=False), t)[0]
+    assert held.hold and held.reason == "incomplete"
+    t += 4_000_000
+    back = dec.on_closest(Closest(**base, cycle=41, stamp_ns=t, distance=0.2, point_velocity=(0.0, 0.0, 0.0), approach_speed=0.0,
+                                  link_speed=0.0, complete=True), t)[0]
+    assert not back.hold and back.value <= value * 1.2 + 1e-12

@@ -187,3 +187,15 @@ def test_other_robot_point_velocity_and_finite_differences(two_arm):
         assert np.allclose(c.other_velocity, m10.point_velocity(Q10, qd10, "forearm_link", p10))
     # accel and jerk from the link speed over the joint stamps (4 ms apart)
     assert c.link_accel != 0.0 and c.link_jerk != 0.0
+
+
+def test_a_report_that_overtakes_its_joints_waits_for_them(two_arm):
+    agg = Aggregator(two_arm, deadline_ns=16 * MS)
+    out, _ = agg.on_report(report(two_arm, "ur5", "0of1", 3, 0.3), now_ns=0)
+    assert out == []  # no joints of cycle 3 yet: no velocities to give
+    out, why = agg.on_joints(js(two_arm, "ur5", 3, Q5), now_ns=1 * MS)
+    assert why is None and len(out) == 1 and out[0].complete and out[0].cycle == 3
+    # and if they never come, the deadline says so
+    agg.on_report(report(two_arm, "ur5", "0of1", 4, 0.3), now_ns=2 * MS)
+    late = agg.tick(now_ns=20 * MS)
+    assert len(late) == 1 and not late[0].complete and late[0].missing == ("joints",)

@@ -47,20 +47,26 @@ class Aggregator:
             n = cell.shards(r.id).count
             self.robots[r.id] = _Robot(tuple(shard_name(k, n) for k in range(n)))
         self.obstacles: dict[str, ObstaclePose] = {}
+        self._frames: "OrderedDict[tuple[str, int], tuple]" = OrderedDict()  # FK per (robot, cycle), shared by both robots' Closest
         self.static = {o.id for o in cell.obstacles if not o.dynamic}
         self.rejected = 0
 
     # inputs -----------------------------------------------------------------------------
-    def on_joints(self, msg: JointState, now_ns: int) -> str | None:
+    def on_joints(self, msg: JointState, now_ns: int) -> tuple[list[Closest], str | None]:
+        """Take a joint state; returns the Closest it completes (its shards may have come first) and why it was refused."""
         r = self.robots.get(msg.robot)
         if msg.cell != self.cell.name or r is None:
-            return self._refuse(f"joints for unknown cell/robot {msg.cell}/{msg.robot}")
+            return [], self._refuse(f"joints for unknown cell/robot {msg.cell}/{msg.robot}")
         r.joints[msg.cycle] = msg
         while len(r.joints) > HISTORY:
             r.joints.popitem(last=False)
-        if msg.cycle > r.last_cycle and msg.cycle not in r.pending:
-            r.pending[msg.cycle] = _Cycle(now_ns)
-        return None
+        if msg.cycle > r.last_cycle:
+            c = r.pending.get(msg.cycle)
+            if c is None:
+                r.pending[msg.cycle] = _Cycle(now_ns)
+            elif len(c.reports) == len(r.shards):
+                return [self._publish(msg.robot, msg.cycle, complete=True)], None
+        return [], None
 
     def on_obstacle(self, msg: ObstaclePose) -> str | None:
         if msg.cell != self.cell.name:
@@ -81,7 +87,9 @@ class Aggregator:
         if c is None:
             c = r.pending[msg.cycle] = _Cycle(now_ns)
         c.reports[msg.shard] = msg
-        if len(c.reports) == len(r.shards):
+        # Complete once every shard is in and the cycle's joints too (a fast worker's report can
+        # overtake them): the witness velocities need them.
+        if len(c.reports) == len(r.shards) and msg.cycle in r.joints:
             return [self._publish(msg.robot, msg.cycle, complete=True)], None
         return [], None
 
@@ -126,7 +134,7 @@ class Aggregator:
         model = self.models[rid]
         p = np.array(best.point)
         q = np.array(best.other_point)
-        vp = model.point_velocity(js.positions, js.velocities, best.link, p)
+        vp = model.point_velocity(js.positions, js.velocities, best.link, p, self._fk(rid, js))
         vq = self._other_velocity(best.other, q, cycle)
         gap = q - p
         norm = float(np.linalg.norm(gap))
@@ -167,7 +175,16 @@ class Aggregator:
         js = other_robot.joints.get(cycle) or (next(reversed(other_robot.joints.values())) if other_robot.joints else None)
         if js is None:
             return np.zeros(3)
-        return self.models[kind].point_velocity(js.positions, js.velocities, name, point)
+        return self.models[kind].point_velocity(js.positions, js.velocities, name, point, self._fk(kind, js))
+
+    def _fk(self, rid: str, js: JointState):
+        key = (rid, js.cycle)
+        f = self._frames.get(key)
+        if f is None:
+            f = self._frames[key] = self.models[rid].frames(js.positions)
+            while len(self._frames) > 4 * len(self.robots):
+                self._frames.popitem(last=False)
+        return f
 
 
 def _t(v) -> tuple[float, float, float]:

@@ -73,7 +73,10 @@ def run(args) -> int:
                             out.put(keys.closest(cell.name, c.robot), c)
                             published += 1
                     elif tag == JOINTS:
-                        why = agg.on_joints(decode(payload, JointState), now)
+                        closest, why = agg.on_joints(decode(payload, JointState), now)
+                        for c in closest:
+                            out.put(keys.closest(cell.name, c.robot), c)
+                            published += 1
                     else:
                         why = agg.on_obstacle(decode(payload, ObstaclePose))
                     if why:

@@ -224,10 +224,13 @@ class RobotModel:
         """link2cell 4x4 of every link (and the tool) at joints q."""
         return self.frames(q)[0]
 
-    def point_velocity(self, q, qd, link: str, point) -> np.ndarray:
-        """Velocity in the cell frame of a point fixed to ``link`` (given in the cell frame) at joints q, qd."""
+    def point_velocity(self, q, qd, link: str, point, frames=None) -> np.ndarray:
+        """Velocity in the cell frame of a point fixed to ``link`` (given in the cell frame) at joints q, qd.
+
+        ``frames``: this model's ``frames(q)`` if the caller already has them.
+        """
         qd = self._check(qd)
-        _, axes = self.frames(q)
+        _, axes = frames if frames is not None else self.frames(q)
         p = np.asarray(point, dtype=float)
         v = np.zeros(3)
         for k in self._ancestors[link]:

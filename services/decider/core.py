@@ -58,6 +58,7 @@ class _Robot:
     distance: float = 0.0
     d_max: float = 0.0
     approaching: bool = False
+    before_fault: float = 1.0  # the override when a HOLD for bad data began: good data never restores more
     warning_ratio: float | None = None  # eq. (1)'s factor of the previous sample, when it reduced
 
 
@@ -250,8 +251,11 @@ class Decider:
                     # a robot that was held for a late message in the zone stuck for good.
                     release = d > d_min
                 if release:
+                    # Bad data must never end faster than it began: a robot slowed to 0.1 % before a
+                    # late message comes back at 0.1 %, not at the restart value.
+                    was_fault = r.hold_kind == "fault"
                     r.hold_kind = None
-                    r.value = self.restart_value
+                    r.value = min(self.restart_value, r.before_fault) if was_fault else self.restart_value
                     return [self._emit(r, zone, now_ns)]
             r.value = 0.0
             return [self._emit(r, "hold", now_ns)]
@@ -375,6 +379,7 @@ class Decider:
         r.warning_ratio = None
         if r.hold_kind is None:
             r.hold_kind = "fault"
+            r.before_fault = r.value
         r.value = 0.0
         return self._emit(r, reason, now_ns)
 

@@ -31,7 +31,10 @@ def series(path: str) -> dict:
         try:
             if k.kind == "closest":
                 m = decode(data, Closest)
-                out[m.robot]["closest"].append((m.stamp_ns, m.distance))
+                if m.complete:
+                    out[m.robot]["closest"].append((m.stamp_ns, m.distance))
+                else:
+                    out[m.robot].setdefault("incomplete", []).append(m.stamp_ns)
             elif k.kind == "override":
                 m = decode(data, Override)
                 out[m.robot]["override"].append((m.stamp_ns, m.value, m.d_max, m.d_min, m.hold))
@@ -53,7 +56,7 @@ def plot(path: str, folder: str) -> list[str]:
     robots = data["robots"]
     if not robots:
         raise ValueError(f"{path}: no closest, override or joints messages to plot")
-    t0 = min(s[0][0] for r in robots.values() for s in r.values() if s)
+    t0 = min(s[0][0] for r in robots.values() for k, s in r.items() if s and k != "incomplete")
     Path(folder).mkdir(parents=True, exist_ok=True)
     files = []
     for rid, r in sorted(robots.items()):
@@ -61,6 +64,9 @@ def plot(path: str, folder: str) -> list[str]:
         if r["closest"]:
             t, d = zip(*r["closest"])
             ax1.plot([(x - t0) / 1e9 for x in t], d, label="minimum distance", color="tab:blue")
+        if r.get("incomplete"):
+            ax1.plot([(x - t0) / 1e9 for x in r["incomplete"]], [0.0] * len(r["incomplete"]), "x", color="tab:red", markersize=3,
+                     label="incomplete cycle (held)")
         if r["override"]:
             t, v, dmax, dmin, hold = zip(*r["override"])
             ts = [(x - t0) / 1e9 for x in t]
