@@ -119,7 +119,7 @@ class Key:
     instance: str | None = None
 
 
-KINDS = ("joints", "distance", "closest", "override", "command", "resume", "obstacle_pose", "sim_truth", "alive", "cell")
+KINDS = ("joints", "distance", "closest", "override", "command", "resume", "obstacle_pose", "sim_truth", "viz_closest", "alive", "cell")
 
 
 def parse(key: str) -> Key:
@@ -149,6 +149,8 @@ def parse(key: str) -> Key:
                 return Key(cell, "obstacle_pose", obstacle=check_id("obstacle", obstacle))
             case ["sim", "truth"]:
                 return Key(cell, "sim_truth")
+            case ["viz", "closest"]:
+                return Key(cell, "viz_closest")
             case ["alive", service, instance]:
                 return Key(cell, "alive", service=check_id("service", service), instance=check_id("instance", instance))
             case ["cell"]:
@@ -177,6 +179,8 @@ def build(k: Key) -> str:
             return obstacle_pose(k.cell, k.obstacle)
         case "sim_truth":
             return sim_truth(k.cell)
+        case "viz_closest":
+            return viz_closest(k.cell)
         case "alive":
             return alive(k.cell, k.service, k.instance)
         case "cell":

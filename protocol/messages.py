@@ -148,6 +148,7 @@ class SimTruth(Message, frozen=True, kw_only=True):
     tick: Ns
     stamp_ns: Ns
     robots: dict[str, tuple[float, ...]]
+    obstacles: dict[str, tuple[float, ...]] = {}  # scripted obstacle -> x, y, z, qx, qy, qz, qw at the tick
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

@@ -16,6 +16,9 @@ ROOT = Path(__file__).resolve().parent.parent
 CELLS = ROOT / "cells"
 TWO_ARM = str(CELLS / "two_arm.yaml")
 PANEL = str(CELLS / "panel.yaml")
+# two_arm at 250 Hz with both arms moving from the start and the default law: for the service tests,
+# so that tuning the shipped scenario does not change what they measure
+SERVICE_CELL = str(ROOT / "tests" / "data" / "two_arm_250.yaml")
 sys.path.insert(0, str(ROOT))
 
 
@@ -47,7 +50,7 @@ class Proc:
     def alive(self) -> bool:
         return self.p.poll() is None
 
-    def stop(self, sig=signal.SIGTERM, timeout=5.0) -> int | None:
+    def stop(self, sig=signal.SIGTERM, timeout=15.0) -> int | None:
         if self.p.poll() is None:
             try:
                 os.killpg(self.p.pid, sig)

@@ -100,10 +100,10 @@ def test_hold_brakes_at_the_tool_deceleration_then_stays_until_resume(two_arm):
     v = 1.2
     sim = make_sim(two_arm, v=v)
     run_for(sim, 0.5)
-    r = sim.robots["ur5"]  # brake_decel 3.0
-    assert r.spec.brake_decel == 3.0
+    r = sim.robots["ur10"]  # brake_decel 2.5 (the UR5 waits at home for the first 3 s)
+    assert r.spec.brake_decel == 2.5
     tau0 = r.tau
-    rep, _ = reply(sim, A.HoldCommand(3, "ur5"))
+    rep, _ = reply(sim, A.HoldCommand(3, "ur10"))
     assert rep == A.Ack(3, "HOLD", "STOPPING")
     t_stop = v / r.spec.brake_decel
     run_for(sim, t_stop * 0.5)
@@ -117,8 +117,8 @@ def test_hold_brakes_at_the_tool_deceleration_then_stays_until_resume(two_arm):
     held = r.positions.copy()
     run_for(sim, 0.3)
     assert np.array_equal(r.positions, held) and not np.any(r.velocities)
-    assert sim.joint_reply(1).robots[0].state == A.HOLD
-    rep, _ = reply(sim, A.ResumeCommand(4, "ur5"))
+    assert {j.robot: j.state for j in sim.joint_reply(1).robots}["ur10"] == A.HOLD
+    rep, _ = reply(sim, A.ResumeCommand(4, "ur10"))
     assert rep == A.Ack(4, "RESUME", "RUN")
     run_for(sim, 0.1)
     assert r.s == pytest.approx(0.4) and r.state == A.RUN  # back up at the ramp rate
@@ -128,9 +128,9 @@ def test_hold_brakes_at_the_tool_deceleration_then_stays_until_resume(two_arm):
 def test_hold_with_real_kinematics_stops_within_the_braking_distance(two_arm):
     from services.common.robot import RobotModel
 
-    sim = ControllerSim(two_arm)
-    run_for(sim, 1.0)
-    for rid in ("ur5", "ur10"):
+    for rid, moving_at in (("ur10", 1.0), ("ur5", 3.5)):
+        sim = ControllerSim(two_arm)
+        run_for(sim, moving_at)
         r = sim.robots[rid]
         model = RobotModel(r.spec)
         tcp = lambda: model.fk(r.positions)["tool"][:3, 3].copy()
@@ -166,7 +166,7 @@ def test_tcp_speed_matches_finite_difference_of_fk(two_arm):
 
 def test_program_end_is_done_and_a_loop_program_goes_on(two_arm):
     sim = make_sim(two_arm, v=1.0)
-    run_for(sim, 6.0)
+    run_for(sim, max(r.traj.duration for r in sim.robots.values()) + 0.2)
     for r in sim.robots.values():
         assert r.state == A.DONE
         assert not np.any(r.velocities)
@@ -237,8 +237,13 @@ def test_truth_and_obstacle_poses():
     assert t.tick == 10 and t.stamp_ns == sim.time_ns and set(t.robots) == {"xarm7"}
     assert len(t.robots["xarm7"]) == 7
     clamp = cell.obstacle("clamp")
+    # the scripted obstacles' timeline starts with the first tick a robot runs
+    t0 = sim.motion_start_ns
+    assert t0 == 1_000_000_000 + sim.tick_ns
+    assert set(t.obstacles) == {"clamp"}
+    np.testing.assert_allclose(t.obstacles["clamp"][:3], motion_pose(clamp.motion, (sim.time_ns - t0) / 1e9)[:3, 3])
     for secs in (0.0, 2.5, 5.0):
-        (pose,) = sim.obstacle_poses(1_000_000_000 + int(secs * 1e9))
+        (pose,) = sim.obstacle_poses(t0 + int(secs * 1e9))
         assert pose.obstacle == "clamp"
         want = motion_pose(clamp.motion, secs)
         np.testing.assert_allclose(pose.position, want[:3, 3], atol=1e-12)

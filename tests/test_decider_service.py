@@ -11,7 +11,7 @@ import msgspec
 import pytest
 import yaml
 
-from conftest import TWO_ARM
+from conftest import SERVICE_CELL as TWO_ARM
 from protocol import keys
 from protocol.messages import Closest, Override, decode, encode
 

@@ -303,7 +303,8 @@ def test_record_a_real_run_then_sigterm_and_kill9(spawn, router, tmp_path):
 
     port = free_port()
     spawn(["sim", TWO_ARM, "--port", port, "--truth", "--connect", router], name="sim").wait_output("sim listening")
-    gw = spawn(["gateway", TWO_ARM, "--controller", f"127.0.0.1:{port}", "--connect", router], name="gateway")
+    # every topic of two_arm at 500 Hz: joints polled at 500 Hz, truth at the sim's 500 Hz tick
+    gw = spawn(["gateway", TWO_ARM, "--controller", f"127.0.0.1:{port}", "--rate", "500", "--connect", router], name="gateway")
     a_path, b_path = tmp_path / "a.mcap", tmp_path / "b.mcap"
     rec_a = spawn(["record", TWO_ARM, "-o", a_path, "--connect", router], name="rec-a")
     rec_b = spawn(["record", TWO_ARM, "-o", b_path, "--connect", router], name="rec-b")
@@ -328,7 +329,7 @@ def test_record_a_real_run_then_sigterm_and_kill9(spawn, router, tmp_path):
     seqs, times, payloads = _cycles_by_topic(rows)
     ur5, ur10, tr = keys.joints(CELL, "ur5"), keys.joints(CELL, "ur10"), keys.sim_truth(CELL)
     assert set(seqs) >= {ur5, ur10, tr}, sorted(seqs)
-    for topic, nominal in ((ur5, 250), (ur10, 250), (tr, 500)):
+    for topic, nominal in ((ur5, 500), (ur10, 500), (tr, 500)):
         span = (times[topic][-1] - times[topic][0]) / 1e9
         assert span > 2.5, (topic, span)
         rate = (len(seqs[topic]) - 1) / span

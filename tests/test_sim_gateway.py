@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from conftest import TWO_ARM, free_port
+from conftest import SERVICE_CELL as TWO_ARM, free_port
 from protocol import keys
 from protocol.messages import ControllerCommand, JointState, Override, SimTruth, decode, encode
 from services.common.cell import load_cell
@@ -18,7 +18,7 @@ from services.common.program import trajectory
 
 CELL = "two_arm"
 ROBOTS = ("ur5", "ur10")
-RATE = 250.0
+RATE = load_cell(TWO_ARM).rate_hz  # the gateway polls at the cell rate
 
 
 @pytest.fixture(scope="module")

@@ -164,6 +164,7 @@ class ControllerSim:
         self.tick_ns = max(int(round(1e9 / tick_hz)), 1)
         self.dt = self.tick_ns / 1e9
         self.start_ns = start_ns
+        self.motion_start_ns: int | None = None  # when the first robot ran
         self.time_ns = start_ns  # controller clock at the latest tick
         self.tick = 0
         self.robots: dict[str, RobotSim] = {}
@@ -188,6 +189,9 @@ class ControllerSim:
             r.step(self.dt)
         self.tick += 1
         self.time_ns += self.tick_ns
+        if self.motion_start_ns is None and any(r.state == "RUN" for r in self.robots.values()):
+            # the scripted obstacles start with the programs, so the cell's timeline holds at 100 %
+            self.motion_start_ns = self.time_ns
 
     def resync(self, now_ns: int) -> None:
         """Skip ticks the process could not run (it was stalled): the robots wait, they never jump."""
@@ -258,11 +262,23 @@ class ControllerSim:
             tick=self.tick,
             stamp_ns=self.time_ns,
             robots={rid: tuple(r.positions.tolist()) for rid, r in self.robots.items()},
+            obstacles=self._scripted_at(self.motion_time(self.time_ns)),
         )
+
+    def _scripted_at(self, t: float) -> dict[str, tuple[float, ...]]:
+        out = {}
+        for o in self.dynamic:
+            m = motion_pose(o.motion, t)
+            out[o.id] = tuple(float(x) for x in m[:3, 3]) + matrix_quat(m[:3, :3])
+        return out
+
+    def motion_time(self, now_ns: int) -> float:
+        """Seconds of the scripted obstacles' timeline: wall time since the first robot ran (they ignore the override)."""
+        return 0.0 if self.motion_start_ns is None else max(now_ns - self.motion_start_ns, 0) / 1e9
 
     def obstacle_poses(self, now_ns: int) -> list[ObstaclePose]:
         """Poses of the scripted dynamic obstacles at wall time now (they ignore the override)."""
-        t = max(now_ns - self.start_ns, 0) / 1e9
+        t = self.motion_time(now_ns)
         out = []
         for o in self.dynamic:
             m = motion_pose(o.motion, t)
