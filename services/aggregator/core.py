@@ -60,13 +60,11 @@ class Aggregator:
         r.joints[msg.cycle] = msg
         while len(r.joints) > HISTORY:
             r.joints.popitem(last=False)
-        if msg.cycle > r.last_cycle:
-            c = r.pending.get(msg.cycle)
-            if c is None:
-                r.pending[msg.cycle] = _Cycle(now_ns)
-            elif len(c.reports) == len(r.shards):
-                return [self._publish(msg.robot, msg.cycle, complete=True)], None
-        return [], None
+        if msg.cycle > r.last_cycle and msg.cycle not in r.pending:
+            r.pending[msg.cycle] = _Cycle(now_ns)
+        # these joints may be the last input another robot's cycle was waiting for
+        out = [self._publish(rid, msg.cycle, complete=True) for rid in self.robots if self._ready(rid, msg.cycle)]
+        return out, None
 
     def on_obstacle(self, msg: ObstaclePose) -> str | None:
         if msg.cell != self.cell.name:
@@ -87,11 +85,22 @@ class Aggregator:
         if c is None:
             c = r.pending[msg.cycle] = _Cycle(now_ns)
         c.reports[msg.shard] = msg
-        # Complete once every shard is in and the cycle's joints too (a fast worker's report can
-        # overtake them): the witness velocities need them.
-        if len(c.reports) == len(r.shards) and msg.cycle in r.joints:
+        if self._ready(msg.robot, msg.cycle):
             return [self._publish(msg.robot, msg.cycle, complete=True)], None
         return [], None
+
+    def _ready(self, rid: str, cycle: int) -> bool:
+        """Every shard is in, and the joints of this cycle of the robot and of the robot it is closest to.
+
+        A fast worker's report can overtake the joints; waiting for them keeps the witness velocities
+        those of this cycle, so a replay computes the same Closest.
+        """
+        r = self.robots[rid]
+        c = r.pending.get(cycle)
+        if c is None or len(c.reports) != len(r.shards) or cycle not in r.joints:
+            return False
+        other = min(c.reports.values(), key=lambda rep: rep.distance).other.partition(":")[0]
+        return other not in self.robots or cycle in self.robots[other].joints
 
     def tick(self, now_ns: int) -> list[Closest]:
         """Incomplete Closest for robots whose oldest waiting cycle is past the deadline."""
@@ -121,6 +130,9 @@ class Aggregator:
             # No joints of this cycle: the reports cannot be given velocities; unsafe.
             missing = missing + ("joints",)
         best = min(c.reports.values(), key=lambda rep: rep.distance) if c.reports else None
+        other_robot = best.other.partition(":")[0] if best is not None else ""
+        if other_robot in self.robots and cycle not in self.robots[other_robot].joints:
+            missing = missing + (f"joints:{other_robot}",)
         stamp = js.stamp_ns if js is not None else (best.stamp_ns if best else 0)
         if best is None or missing or unknown:
             # Incomplete: distance 0 so the decider holds; name what is missing.
@@ -172,9 +184,9 @@ class Aggregator:
         other_robot = self.robots.get(kind)
         if other_robot is None:
             return np.zeros(3)
-        js = other_robot.joints.get(cycle) or (next(reversed(other_robot.joints.values())) if other_robot.joints else None)
+        js = other_robot.joints.get(cycle)
         if js is None:
-            return np.zeros(3)
+            return np.zeros(3)  # not reached: _ready and _publish require the other robot's joints of this cycle
         return self.models[kind].point_velocity(js.positions, js.velocities, name, point, self._fk(kind, js))
 
     def _fk(self, rid: str, js: JointState):

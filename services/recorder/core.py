@@ -187,6 +187,7 @@ class Provenance:
     host: str
     started_ns: int
     commit: str | None = None
+    bundle: bytes = b""  # the cell with its non-package files (services.common.cellshare), so a trace replays alone
 
     @property
     def attachment_name(self) -> str:
@@ -210,6 +211,31 @@ class Provenance:
         return m
 
 
+BUNDLE_ATTACHMENT = "cell-bundle.json"
+BUNDLE_MEDIA_TYPE = "application/json"
+
+
+def _bundle(cell) -> bytes:
+    from services.common.cellshare import bundle
+
+    try:
+        return bundle(cell)
+    except OSError:
+        return b""
+
+
+def trace_cell(path: str):
+    """The cell a trace was recorded with, rebuilt from its bundle attachment (no original files needed)."""
+    from services.common.cell import CellError
+    from services.common.cellshare import unbundle
+
+    info = read_info(path)
+    for a in info.attachments:
+        if a.name == BUNDLE_ATTACHMENT:
+            return unbundle(a.data)
+    raise CellError(f"{path}: the trace holds no {BUNDLE_ATTACHMENT} attachment (recorded by an older cellguard?)")
+
+
 def make_provenance(cell, argv: Iterable[str], host: str, started_ns: int) -> Provenance:
     import shlex
 
@@ -223,6 +249,7 @@ def make_provenance(cell, argv: Iterable[str], host: str, started_ns: int) -> Pr
         host=host,
         started_ns=started_ns,
         commit=git_commit(),
+        bundle=_bundle(cell),
     )
 
 
@@ -384,6 +411,9 @@ class TraceWriter:
         self._w.add_metadata(META_FILES, dict(prov.files))
         self._w.add_attachment(create_time=now_ns, log_time=now_ns, name=prov.attachment_name, media_type=CELL_MEDIA_TYPE,
                                data=prov.cell_text.encode())
+        if prov.bundle:
+            self._w.add_attachment(create_time=now_ns, log_time=now_ns, name=BUNDLE_ATTACHMENT, media_type=BUNDLE_MEDIA_TYPE,
+                                   data=prov.bundle)
         self._stream.flush()
 
     # samples

@@ -24,8 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "gateway (joints, commands), worker (distances), aggregator (closest), decider (overrides), sim (truth, obstacle poses)")
     p.add_argument("--wait", type=_seconds, default=1.0, metavar="S",
                    help="wait up to S for a subscriber to match before starting, so the first messages are not lost (default 1)")
-    # Placeholder: the offline re-decision mode replaces this (it will re-run the step functions on the trace).
-    p.add_argument("--check", action="store_true", help="re-run the services' step functions offline and compare (not available yet)")
+    p.add_argument("--check", action="store_true",
+                   help="offline, no Zenoh: re-run the workers', aggregator's and decider's steps on the recorded inputs and "
+                        "compare with the recorded outputs; exit 1 naming the key and cycle of the first difference")
     add_zenoh_arguments(p)
 
 
@@ -62,8 +63,20 @@ def _err(msg: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.check:
-        _err("error: replay --check is not available yet")
-        return 3
+        from services.common.cell import CellError
+        from services.recorder.core import TraceError
+        from services.replay.check import Mismatch, check
+
+        try:
+            result = check(args.file)
+        except Mismatch as exc:
+            _err(f"replay --check: difference on {exc.key} at cycle {exc.cycle}: {exc.what}")
+            return 1
+        except (CellError, TraceError, OSError) as exc:
+            _err(f"error: {exc}")
+            return 2
+        print(result.line(), flush=True)
+        return 0
 
     import os
 

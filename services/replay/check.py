@@ -1,0 +1,239 @@
+"""`cellguard replay TRACE --check`: re-run the workers', aggregator's and decider's steps on a trace's inputs, offline.
+
+Each recorded output is recomputed from the recorded inputs it was made from, by the same step
+code the services run: a DistanceReport from the joint states (and obstacle poses) it names,
+a Closest from its cycle's reports and joints, an Override from its Closest (or the deadline
+tick, or the resume request) at the decider time it carries. Overrides must be bit-identical,
+distances equal to 1e-9 m. The cell comes from the trace itself.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+from protocol import keys
+from protocol.errors import ProtocolError
+from protocol.messages import TYPE_OF_KIND, Closest, DistanceReport, Override, encode, decode
+from services.common.cell import quat_matrix
+
+DIST_TOL = 1e-9
+FLOAT_TOL = 1e-9
+
+
+class Mismatch(Exception):
+    def __init__(self, key: str, cycle: int, what: str):
+        super().__init__(f"{key} cycle {cycle}: {what}")
+        self.key, self.cycle, self.what = key, cycle, what
+
+
+@dataclass
+class CheckResult:
+    reports: int = 0
+    closest: int = 0
+    overrides: int = 0
+    skipped: dict = field(default_factory=lambda: defaultdict(int))  # outputs whose inputs the trace lacks
+
+    def line(self) -> str:
+        s = f"replay --check: {self.reports} distance reports, {self.closest} closest, {self.overrides} overrides recomputed and equal"
+        if self.skipped:
+            s += " (not checkable, inputs not in the trace: " + ", ".join(f"{n} {k}" for k, n in sorted(self.skipped.items())) + ")"
+        return s
+
+
+def _load(path: str):
+    from services.recorder.core import read_messages
+
+    out = []
+    for _schema, ch, m in read_messages(path):
+        try:
+            k = keys.parse(ch.topic)
+        except ProtocolError:
+            continue
+        cls = TYPE_OF_KIND.get(k.kind)
+        if cls is None:
+            continue
+        try:
+            out.append((m.log_time, k, ch.topic, decode(m.data, cls)))
+        except ProtocolError:
+            continue
+    out.sort(key=lambda x: x[0])
+    return out
+
+
+def check(path: str) -> CheckResult:
+    """Raise Mismatch at the first difference; return the counts otherwise."""
+    from services.recorder.core import trace_cell
+
+    cell = trace_cell(path)
+    msgs = _load(path)
+    res = CheckResult()
+    _check_workers(cell, msgs, res)
+    _check_aggregator(cell, msgs, res)
+    _check_decider(cell, msgs, res)
+    return res
+
+
+# ----------------------------------------------------------------------------- workers
+
+
+def _check_workers(cell, msgs, res: CheckResult) -> None:
+    from services.common.engine import Scene
+    from services.worker.core import Worker, _Pose
+
+    joints = {(m.robot, m.cycle): m for _, k, _, m in msgs if k.kind == "joints"}
+    poses = {(m.obstacle, m.stamp_ns): m for _, k, _, m in msgs if k.kind == "obstacle_pose"}
+    scene = Scene(cell)
+    workers = {}
+    for _, k, topic, rep in msgs:
+        if k.kind != "distance":
+            continue
+        kk, _, nn = rep.shard.partition("of")
+        w = workers.get((rep.robot, rep.shard))
+        if w is None:
+            w = workers[(rep.robot, rep.shard)] = Worker(cell, rep.robot, (int(kk), int(nn)), scene=scene)
+        js = {r: joints.get((r, c)) for r, c in rep.inputs.items()}
+        ps = {o: poses.get((o, st)) for o, st in rep.poses.items()}
+        if rep.robot not in js or any(v is None for v in js.values()) or any(v is None for v in ps.values()):
+            res.skipped["distance reports"] += 1
+            continue
+        w.state.joints = dict(js)
+        w.state.poses = {o: _Pose(p.stamp_ns, quat_matrix(p.position, p.orientation)) for o, p in ps.items()}
+        w.state.last_cycle = rep.cycle - rep.skipped - 1
+        got = w.compute()
+        _same_report(topic, rep, got)
+        res.reports += 1
+
+
+def _same_report(topic: str, want: DistanceReport, got: DistanceReport) -> None:
+    if got is None:
+        raise Mismatch(topic, want.cycle, "recorded a report, recomputed none")
+    if abs(got.distance - want.distance) > DIST_TOL:
+        raise Mismatch(topic, want.cycle, f"distance recorded {want.distance!r}, recomputed {got.distance!r}")
+    if (got.link, got.other, got.unknown, got.inputs, got.poses, got.skipped) != (want.link, want.other, want.unknown, want.inputs, want.poses, want.skipped):
+        raise Mismatch(topic, want.cycle, f"recorded {want.link} -> {want.other} (unknown {want.unknown}), "
+                                          f"recomputed {got.link} -> {got.other} (unknown {got.unknown})")
+    if set(got.links) != set(want.links):
+        raise Mismatch(topic, want.cycle, f"links recorded {sorted(want.links)}, recomputed {sorted(got.links)}")
+    for ln, v in want.links.items():
+        if abs(got.links[ln].distance - v.distance) > DIST_TOL:
+            raise Mismatch(topic, want.cycle, f"link {ln} distance recorded {v.distance!r}, recomputed {got.links[ln].distance!r}")
+    for a, b in ((want.point, got.point), (want.other_point, got.other_point)):
+        if any(abs(x - y) > DIST_TOL for x, y in zip(a, b)):
+            raise Mismatch(topic, want.cycle, f"witness point recorded {a}, recomputed {b}")
+
+
+# ----------------------------------------------------------------------------- aggregator
+
+
+def _check_aggregator(cell, msgs, res: CheckResult) -> None:
+    from services.aggregator.core import Aggregator
+
+    agg = Aggregator(cell, deadline_ns=1)
+    joints = {(m.robot, m.cycle): (t, m) for t, k, _, m in msgs if k.kind == "joints"}
+    reports = defaultdict(list)
+    for t, k, _, m in msgs:
+        if k.kind == "distance":
+            reports[(m.robot, m.cycle)].append((t, m))
+    robots = [r.id for r in cell.robots]
+    for t, k, topic, m in msgs:
+        if k.kind == "obstacle_pose":
+            agg.on_obstacle(m)
+            continue
+        if k.kind != "closest":
+            continue
+        if m.complete:
+            needed = [joints.get((r, m.cycle)) for r in robots]
+            reps = [rep for _, rep in reports.get((m.robot, m.cycle), [])]
+            if needed[robots.index(m.robot)] is None or not reps:
+                res.skipped["closest"] += 1
+                continue
+            for j in needed:
+                if j is not None:
+                    agg.on_joints(j[1], t)
+            out = []
+            for rep in reps:
+                got, _ = agg.on_report(rep, t)
+                out += got
+        else:
+            # Which shards had come in when the deadline struck depends on arrival order at the
+            # aggregator, which no other subscriber sees; what must hold is that it said "incomplete"
+            # with distance 0, so that the decider held.
+            if m.distance != 0.0 or not m.missing:
+                raise Mismatch(topic, m.cycle, f"incomplete Closest with distance {m.distance} and missing {m.missing}")
+            res.skipped["incomplete closest (arrival-order dependent, checked: distance 0)"] += 1
+            continue
+        mine = [c for c in out if c.robot == m.robot and c.cycle == m.cycle]
+        if not mine:
+            raise Mismatch(topic, m.cycle, "recorded a Closest, the aggregator step published none from the same inputs")
+        _same_closest(topic, m, mine[-1])
+        res.closest += 1
+
+
+def _same_closest(topic: str, want: Closest, got: Closest) -> None:
+    for f in want.__struct_fields__:
+        if f == "stamp_ns" and not want.complete:
+            continue
+        a, b = getattr(want, f), getattr(got, f)
+        if isinstance(a, float):
+            ok = abs(a - b) <= FLOAT_TOL * max(1.0, abs(a))
+        elif isinstance(a, tuple) and a and isinstance(a[0], float):
+            ok = all(abs(x - y) <= FLOAT_TOL * max(1.0, abs(x)) for x, y in zip(a, b))
+        else:
+            ok = a == b
+        if not ok:
+            raise Mismatch(topic, want.cycle, f"{f} recorded {a!r}, recomputed {b!r}")
+
+
+# ----------------------------------------------------------------------------- decider
+
+
+def _check_decider(cell, msgs, res: CheckResult) -> None:
+    from services.decider.core import Decider
+
+    overrides = [(t, topic, m) for t, k, topic, m in msgs if k.kind == "override"]
+    decided = [(t, topic, m) for t, topic, m in overrides if m.policy != "off"]
+    if not decided:
+        return
+    first = decided[0][2]
+    dec = Decider(cell, first.policy, first.law, start_ns=None)
+    # the decider started at most one deadline before its first output (robots it never heard of are held then)
+    dec.start_ns = min(m.stamp_ns for _, _, m in decided) - dec.deadline_ns - 1
+    # Each Override names the cycle of its Closest and carries the decider time it was made at:
+    # replay in decider time, not in the order some subscriber happened to receive things.
+    closest: dict[tuple[str, int], Closest] = {(m.robot, m.cycle): m for _, k, _, m in msgs if k.kind == "closest"}
+    resumes = sorted((m for _, k, _, m in msgs if k.kind == "resume"), key=lambda r: r.stamp_ns)
+    pending_tick: dict[int, list[Override]] = {}
+    for _, topic, m in sorted(decided, key=lambda x: x[2].stamp_ns):
+        if m.policy == "off":
+            continue
+        now = m.stamp_ns
+        if m.reason == "deadline":
+            out = pending_tick.pop(now, None)
+            if out is None:
+                out = dec.tick(now)
+                pending_tick[now] = out
+            got = [o for o in out if o.robot == m.robot]
+            out[:] = [o for o in out if o.robot != m.robot]
+            if not out:
+                pending_tick.pop(now, None)
+        elif m.reason == "command":
+            req = next((r for r in reversed(resumes) if r.robot == m.robot and r.stamp_ns <= now), None)
+            if req is None:
+                res.skipped["overrides"] += 1
+                continue
+            got = dec.on_resume(req, now) or dec.resume(m.robot, now)
+        else:
+            c = closest.get((m.robot, m.cycle))
+            if c is None:
+                res.skipped["overrides"] += 1
+                continue
+            got = dec.on_closest(c, now)
+        if not got:
+            raise Mismatch(topic, m.cycle, f"recorded an Override ({m.reason}), the decider step made none")
+        if encode(got[0]) != encode(m):
+            diff = [f for f in m.__struct_fields__ if getattr(m, f) != getattr(got[0], f)]
+            raise Mismatch(topic, m.cycle, "override differs in " + ", ".join(
+                f"{f} (recorded {getattr(m, f)!r}, recomputed {getattr(got[0], f)!r})" for f in diff))
+        res.overrides += 1
