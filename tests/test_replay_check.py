@@ -1,0 +1,116 @@
+"""`cellguard replay TRACE --check` on a real recorded run: passes untouched, fails naming the cycle when tampered."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+from mcap.writer import Writer
+
+from conftest import ROOT, TWO_ARM, free_port
+from services.recorder.core import read_info, read_messages
+
+
+@pytest.fixture(scope="module")
+def trace(tmp_path_factory):
+    path = tmp_path_factory.mktemp("trace") / "two_arm.mcap"
+    cmd = [sys.executable, "-m", "services.cli", "run", TWO_ARM, "--record", str(path), "--duration", "8",
+           "--listen", f"tcp/127.0.0.1:{free_port()}", "--json"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return path
+
+
+def check(path, cwd=ROOT, env=None):
+    return subprocess.run([sys.executable, "-m", "services.cli", "replay", str(path), "--check"], cwd=cwd, capture_output=True,
+                          text=True, timeout=300, env=env)
+
+
+def test_untouched_trace_checks_equal(trace):
+    out = check(trace)
+    assert out.returncode == 0, out.stderr
+    line = out.stdout.strip()
+    counts = [int(w) for w in line.replace(",", " ").split() if w.isdigit()]
+    assert line.startswith("replay --check:") and all(n > 50 for n in counts[:3]), line
+
+
+def test_the_trace_is_self_contained(trace, tmp_path):
+    # a copy, checked from another folder with an empty cache: the cell and its tool meshes come from the trace
+    copy = tmp_path / "copy.mcap"
+    shutil.copy(trace, copy)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), CELLGUARD_CACHE=str(tmp_path / "cache"))
+    out = check(copy, cwd=tmp_path, env=env)
+    assert out.returncode == 0, out.stderr
+    assert sorted(p.name for p in (tmp_path / "cache").rglob("*.stl")) == ["gripper.stl", "welding_torch.stl"]
+
+
+def rewrite(src, dst, change):
+    """Copy a trace record by record, letting ``change(topic, data)`` return replacement bytes (or None)."""
+    info = read_info(src)
+    with open(dst, "wb") as f:
+        w = Writer(f)
+        w.start(profile=info.profile, library=info.library)
+        schema_ids, channel_ids = {}, {}
+        for a in info.attachments:
+            w.add_attachment(create_time=a.create_time, log_time=a.log_time, name=a.name, media_type=a.media_type, data=a.data)
+        for name, md in info.metadata.items():
+            w.add_metadata(name, md)
+        for schema, ch, m in read_messages(src):
+            sid = 0
+            if schema is not None:
+                if schema.id not in schema_ids:
+                    schema_ids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+                sid = schema_ids[schema.id]
+            if ch.id not in channel_ids:
+                channel_ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sid, ch.metadata)
+            data = change(ch.topic, m.data) or m.data
+            w.add_message(channel_ids[ch.id], m.log_time, data, m.publish_time, m.sequence)
+        w.finish()
+
+
+def test_a_tampered_override_fails_naming_key_and_cycle(trace, tmp_path):
+    target = {}
+
+    def bump(topic, data):
+        if target or not topic.endswith("/override"):
+            return None
+        d = json.loads(data)
+        if d["hold"] or d["reason"] == "deadline" or d["value"] >= 0.9:
+            return None
+        target.update(topic=topic, cycle=d["cycle"])
+        d["value"] = round(d["value"] + 0.05, 6)  # a decision that would have let the robot go faster
+        return json.dumps(d, separators=(",", ":")).encode()
+
+    bad = tmp_path / "tampered.mcap"
+    rewrite(trace, bad, bump)
+    assert target, "the trace has a warning-zone override to tamper with"
+    out = check(bad)
+    assert out.returncode == 1
+    assert f"difference on {target['topic']} at cycle {target['cycle']}" in out.stderr, out.stderr
+    assert "value" in out.stderr
+
+
+def test_a_tampered_distance_fails(trace, tmp_path):
+    target = {}
+
+    def shift(topic, data):
+        if target or "/distance/" not in topic:
+            return None
+        d = json.loads(data)
+        target.update(topic=topic, cycle=d["cycle"])
+        d["distance"] += 1e-6
+        return json.dumps(d, separators=(",", ":")).encode()
+
+    bad = tmp_path / "tampered-distance.mcap"
+    rewrite(trace, bad, shift)
+    out = check(bad)
+    assert out.returncode == 1 and f"{target['topic']} at cycle {target['cycle']}" in out.stderr, out.stderr
+
+
+def test_check_of_a_file_that_is_not_a_trace(tmp_path):
+    p = tmp_path / "junk.mcap"
+    p.write_bytes(b"not an mcap file at all")
+    out = check(p)
+    assert out.returncode == 2 and "error" in out.stderr
