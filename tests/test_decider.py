@@ -8,7 +8,7 @@ import math
 import msgspec
 import pytest
 
-from conftest import TWO_ARM
+from conftest import SERVICE_CELL as TWO_ARM
 from protocol.messages import Closest, Override, encode
 from services.common.cell import load_cell
 from services.decider.core import (

@@ -168,7 +168,7 @@ def _run(cell, args, logdir: Path, out) -> dict:
     try:
         group = []
         if args.record:
-            group.append(start("recorder", ["record", cellfile, "-o", args.record, *z], "recorder ready"))
+            group.append(start("recorder", ["record", cellfile, "-o", args.record, "--force", *z], "recorder ready"))
         for r in cell.robots:
             n = cell.shards(r.id).count
             for k in range(n):
