@@ -172,8 +172,11 @@ def test_trace_round_trips_through_the_standard_reader(tmp_path, cell):
     for p in urdfs + tools:
         assert files[p] == hashlib.sha256(open(p, "rb").read()).hexdigest()
     assert any(p.endswith((".stl", ".dae", ".obj")) and "ur_description" in p for p in files), files
-    assert [a.name for a in attachments] == ["two_arm.yaml"]
+    assert [a.name for a in attachments] == ["two_arm.yaml", "cell-bundle.json"]
     assert attachments[0].data.decode() == open(TWO_ARM).read()
+    from services.common.cellshare import unbundle
+
+    assert unbundle(attachments[1].data).source == open(TWO_ARM).read()  # the trace carries its cell and tool meshes
 
     info = read_info(path)
     assert info.complete and info.cell_name == "two_arm" and info.cell_text == open(TWO_ARM).read()

@@ -51,8 +51,9 @@ def test_pacer_keeps_log_time_gaps_scaled_by_speed():
 def test_bad_arguments_fail_in_one_line(tmp_path, capsys):
     path = tmp_path / "t.mcap"
     write_trace(path, run_messages(0.05))
-    assert cli(["replay", str(path), "--check"]) == 3
-    assert "not available yet" in capsys.readouterr().err
+    # a trace written without the cell bundle cannot be re-decided offline: said in one line, exit 2
+    assert cli(["replay", str(path), "--check"]) == 2
+    assert "cell-bundle.json" in capsys.readouterr().err
     assert cli(["replay", str(path), "--replace", "planner"]) == 2
     assert "unknown service 'planner'" in capsys.readouterr().err
     assert cli(["replay", str(tmp_path / "none.mcap")]) == 2

@@ -46,7 +46,8 @@ class Aggregator:
         for r in cell.robots:
             n = cell.shards(r.id).count
             self.robots[r.id] = _Robot(tuple(shard_name(k, n) for k in range(n)))
-        self.obstacles: dict[str, ObstaclePose] = {}
+        self.obstacles: dict[str, ObstaclePose] = {}  # newest per obstacle
+        self._pose_history: dict[str, "OrderedDict[int, ObstaclePose]"] = {}  # by stamp, to match the pose a worker used
         self._frames: "OrderedDict[tuple[str, int], tuple]" = OrderedDict()  # FK per (robot, cycle), shared by both robots' Closest
         self.static = {o.id for o in cell.obstacles if not o.dynamic}
         self.rejected = 0
@@ -70,6 +71,10 @@ class Aggregator:
         if msg.cell != self.cell.name:
             return self._refuse(f"pose for unknown cell {msg.cell}")
         self.obstacles[msg.obstacle] = msg
+        h = self._pose_history.setdefault(msg.obstacle, OrderedDict())
+        h[msg.stamp_ns] = msg
+        while len(h) > 4 * HISTORY:
+            h.popitem(last=False)
         return None
 
     def on_report(self, msg: DistanceReport, now_ns: int) -> tuple[list[Closest], str | None]:
@@ -147,7 +152,7 @@ class Aggregator:
         p = np.array(best.point)
         q = np.array(best.other_point)
         vp = model.point_velocity(js.positions, js.velocities, best.link, p, self._fk(rid, js))
-        vq = self._other_velocity(best.other, q, cycle)
+        vq = self._other_velocity(best.other, q, cycle, best.poses)
         gap = q - p
         norm = float(np.linalg.norm(gap))
         if norm > 1e-9:
@@ -174,12 +179,13 @@ class Aggregator:
             link_jerk=jerk if math.isfinite(jerk) else 0.0, complete=True, missing=(),
         )
 
-    def _other_velocity(self, other: str, point: np.ndarray, cycle: int) -> np.ndarray:
+    def _other_velocity(self, other: str, point: np.ndarray, cycle: int, used: dict[str, int]) -> np.ndarray:
         kind, _, name = other.partition(":")
         if kind == "obstacle":
             if name in self.static:
                 return np.zeros(3)
-            pose = self.obstacles.get(name)
+            # the velocity of the very pose the worker measured against (a replay finds the same one)
+            pose = self._pose_history.get(name, {}).get(used.get(name, -1)) or self.obstacles.get(name)
             return np.array(pose.velocity) if pose is not None and pose.velocity is not None else np.zeros(3)
         other_robot = self.robots.get(kind)
         if other_robot is None:
