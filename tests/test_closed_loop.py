@@ -66,3 +66,31 @@ def test_a_failing_service_stops_the_run_and_says_which(tmp_path):
     bad.write_text("cell: x\n")
     out = subprocess.run([sys.executable, "-m", "services.cli", "run", str(bad)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and str(bad) in out.stderr
+
+
+def test_a_service_that_dies_mid_run_stops_everything_and_is_named(tmp_path):
+    import os
+    import signal
+    import time
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "run", TWO_ARM, "--listen", endpoint, "--logs", str(tmp_path)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        end = time.monotonic() + 90
+        while not (tmp_path / "gateway.log").exists() or "gateway connected" not in (tmp_path / "gateway.log").read_text():
+            assert p.poll() is None and time.monotonic() < end, p.stderr.read() if p.poll() is not None else "no start"
+            time.sleep(0.2)
+        victim = subprocess.run(["pgrep", "-f", f"worker .*--robot ur10 .*--connect {endpoint}"], capture_output=True, text=True)
+        pids = [int(x) for x in victim.stdout.split()]
+        assert pids, "the UR10 worker of this run"
+        os.kill(pids[0], signal.SIGKILL)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 1
+    assert "worker-ur10-0of1 exited with status -9" in err, err[-2000:]
+    # nothing of the run is left behind
+    left = subprocess.run(["pgrep", "-f", f"--connect {endpoint}"], capture_output=True, text=True)
+    assert left.stdout.strip() == "", left.stdout
