@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -27,12 +26,7 @@ from protocol.messages import Closest, DistanceReport, JointState, decode, encod
 from services.common.cell import load_cell  # noqa: E402
 from services.common.program import trajectory  # noqa: E402
 from services.common.zenoh_io import make_config  # noqa: E402
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from services.launcher.main import free_port  # noqa: E402
 
 
 def start(args, ready):

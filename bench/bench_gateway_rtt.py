@@ -33,12 +33,7 @@ from protocol import keys  # noqa: E402
 from protocol.messages import ControllerCommand, JointState, Override, decode, encode  # noqa: E402
 from services.common.cell import load_cell  # noqa: E402
 from services.common.zenoh_io import make_config  # noqa: E402
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from services.launcher.main import free_port  # noqa: E402
 
 
 def pct(xs, q):

@@ -23,8 +23,6 @@ Ns = Annotated[int, msgspec.Meta(ge=0, description="integer nanoseconds")]
 Fraction = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
 Distance = Annotated[float, msgspec.Meta(ge=0.0, description="metres; 0 means contact")]
 
-STATES = ("RUN", "HOLD", "STOPPING", "DONE", "IDLE", "FAULT", "UNKNOWN")
-REASONS = ("clear", "warning", "hold", "receding", "incomplete", "stale", "deadline", "command")
 
 
 class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
@@ -42,7 +40,7 @@ class JointState(Message, frozen=True, kw_only=True):
     positions: tuple[float, ...]  # rad (or m for prismatic joints)
     velocities: tuple[float, ...]  # rad/s
     override: Fraction  # applied by the controller
-    state: str
+    state: str  # the controller's, one of protocol.ascii.STATES
 
 
 class ObstaclePose(Message, frozen=True, kw_only=True):
@@ -115,7 +113,7 @@ class Override(Message, frozen=True, kw_only=True):
     d_min: Distance
     d_max: Distance
     approaching: bool
-    reason: str
+    reason: str  # clear | warning | hold | receding | incomplete | stale | deadline | command
 
 
 class ControllerCommand(Message, frozen=True, kw_only=True):
@@ -232,7 +230,3 @@ def json_schema(cls: type[Message]) -> dict[str, Any]:
     schema.setdefault("$schema", "https://json-schema.org/draft/2020-12/schema")
     schema.setdefault("title", cls.__name__)
     return schema
-
-
-def to_builtins(msg: Message) -> dict[str, Any]:
-    return msgspec.to_builtins(msg)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,11 +20,7 @@ PANEL = str(CELLS / "panel.yaml")
 SERVICE_CELL = str(ROOT / "tests" / "data" / "two_arm_250.yaml")
 sys.path.insert(0, str(ROOT))
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from services.launcher.main import free_port  # noqa: E402  (re-exported for the tests)
 
 
 class Proc:

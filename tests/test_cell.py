@@ -123,7 +123,7 @@ def test_missing_required_and_bad_values(tmp_path):
 def test_sharding_validation(tmp_path):
     d = base_doc()
     d["sharding"] = {"ur5": [["base_link", "tool"], ["forearm_link"]]}
-    msg = expect_error(tmp_path, d, "sharding.ur5", "links not in any shard")
+    expect_error(tmp_path, d, "sharding.ur5", "links not in any shard")
     d["sharding"] = {"ur5": [["base_link"], ["base_link"]]}
     expect_error(tmp_path, d, "sharding.ur5[1][0]", "already in shard 0")
     d["sharding"] = {"ur7": 2}

@@ -229,7 +229,7 @@ def test_manual_resume_cell_needs_cellguard_resume(spawn, router, overrides, pum
     dec = start_decider(spawn, router, "--deadline", "1.0", "--max-age", "5", cell=cell)
     pump = pumps()
     c = pump.set(d=0.8)
-    o = overrides.wait(lambda o: o.cycle >= c and not o.hold, what="running")
+    overrides.wait(lambda o: o.cycle >= c and not o.hold, what="running")
     rc, out = run_tool(spawn, ["resume", cell, "ur5", "--connect", router], "resume-free")
     assert rc == 0 and "ur5 is not held" in out, out
 

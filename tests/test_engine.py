@@ -94,7 +94,6 @@ def test_per_link_other_is_an_argmin(two_arm):
 
 
 def test_contact_is_zero_with_a_contact_point(two_arm):
-    cell = two_arm.cell
     # both arms reach for the same point: interpenetrating
     two_arm.set_robot("ur5", [-0.846, -1.22, 1.318, -1.669, -1.57, 0.0])
     two_arm.set_robot("ur10", [0.416, -1.555, 2.085, -2.101, -1.57, 0.0])

@@ -13,7 +13,8 @@ from protocol import ascii as A
 from protocol import keys
 from protocol.messages import Override, encode
 from services.common.cell import load_cell
-from services.gateway.core import Gateway, LogLimiter
+from services.common.loglimit import LogLimiter
+from services.gateway.core import Gateway
 
 MS = 1_000_000
 PERIOD = 4 * MS  # 250 Hz

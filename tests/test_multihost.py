@@ -1,16 +1,9 @@
 """Two hosts (network namespaces): the controller side and the UR5 worker on one, the UR10's two shards on the other."""
 
-import time
-
 import pytest
-import zenoh
 
 from conftest import TWO_ARM, free_port
 from netns import Hosts
-from protocol import keys
-from protocol.messages import Closest, DistanceReport, Override, JointState, decode, encode
-from services.common.cell import load_cell
-from services.common.zenoh_io import make_config
 
 
 @pytest.fixture
@@ -30,7 +23,7 @@ def test_shards_on_another_host_fetch_the_cell_and_complete_the_cycle(spawn, hos
     d["sharding"] = {"ur10": 2}
     cellfile = tmp_path / "two_arm.yaml"
     cellfile.write_text(yaml.safe_dump(d))
-    a, b = hosts.addr["a"], hosts.addr["b"]
+    a = hosts.addr["a"]
     router = f"tcp/{a}:7447"
     on_a, on_b = hosts.prefix("a"), hosts.prefix("b")
     spawn(["router", "--listen", router, "--cell", cellfile], name="a-router", prefix=on_a).wait_output("serving cell two_arm")

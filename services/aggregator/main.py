@@ -9,7 +9,8 @@ from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import DistanceReport, JointState, ObstaclePose, decode
 from services.common.cell import CellError, load_cell
-from services.common.zenoh_io import Inbox, Outbox, RateLimitedLog, add_zenoh_arguments, instance_id, liveliness_token, open_session, stop_flag
+from services.common.loglimit import LogLimiter
+from services.common.zenoh_io import Inbox, Outbox, add_zenoh_arguments, warn, instance_id, liveliness_token, open_session, stop_flag
 
 JOINTS, POSE, REPORT = 0, 1, 2
 
@@ -53,7 +54,13 @@ def run(args) -> int:
     inbox.subscribe(keys.all_distances(cell.name), REPORT)
     out = Outbox(session)
     token = liveliness_token(session, keys.alive(cell.name, "aggregator", instance_id()))
-    log = RateLimitedLog("aggregator")
+    limiter = LogLimiter()
+
+    def log(kind: str, message: str) -> None:
+        line = limiter.line(kind, "aggregator: " + message, time.monotonic_ns())
+        if line:
+            warn(line)
+
     print(f"aggregator ready: {len(cell.robots)} robots, deadline {deadline_s * 1e3:.1f} ms", flush=True)
     published = incomplete = 0
     # Wake at least a few times per deadline so incomplete cycles go out on time.
@@ -80,9 +87,9 @@ def run(args) -> int:
                     else:
                         why = agg.on_obstacle(decode(payload, ObstaclePose))
                     if why:
-                        log("refused", f"{sample.key_expr}: {why}", time.monotonic())
+                        log("refused", f"{sample.key_expr}: {why}")
                 except ProtocolError as exc:
-                    log("malformed", f"{sample.key_expr}: {exc}", time.monotonic())
+                    log("malformed", f"{sample.key_expr}: {exc}")
                 item = inbox.get_nowait()
             for c in agg.tick(time.time_ns()):
                 out.put(keys.closest(cell.name, c.robot), c)

@@ -87,7 +87,6 @@ def serve(session, cell: Cell):
 
 def fetch(session, cell_name: str, timeout_s: float = 5.0) -> Cell:
     """Get a cell bundle from whoever serves it; CellError when nobody answers in time."""
-    import zenoh
 
     key = cell_description(cell_name)
     replies = session.get(key, timeout=timeout_s)

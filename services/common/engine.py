@@ -121,25 +121,6 @@ def _sphere_cover(mesh: trimesh.Trimesh, center: np.ndarray, radius: float) -> t
     return np.array(cs, dtype=float), np.array(rs, dtype=float)
 
 
-def _sphere_bounds(pa: list, pb: list) -> np.ndarray:
-    """Lower bound on the distance of every pair (a, b): the closest pair of their covering spheres."""
-    ca = np.concatenate([x.world_spheres() for x in pa]) if len(pa) > 1 else pa[0].world_spheres()
-    cb = np.concatenate([y.world_spheres() for y in pb]) if len(pb) > 1 else pb[0].world_spheres()
-    ra = np.concatenate([x.sph_r for x in pa]) if len(pa) > 1 else pa[0].sph_r
-    rb = np.concatenate([y.sph_r for y in pb]) if len(pb) > 1 else pb[0].sph_r
-    na = np.einsum("ij,ij->i", ca, ca)
-    nb = np.einsum("ij,ij->i", cb, cb)
-    s = na[:, None] + nb[None, :]
-    # |a-b|^2 = |a|^2 + |b|^2 - 2 a.b is off by at most ~8 eps (|a|^2 + |b|^2): subtract 4e-15 (|a|^2 + |b|^2)
-    # before the root so the bound stays below the true centre distance.
-    d2 = s * (1.0 - 4e-15) - 2.0 * (ca @ cb.T)
-    np.maximum(d2, 0.0, out=d2)
-    d = np.sqrt(d2, out=d2)
-    d -= ra[:, None]
-    d -= rb[None, :]
-    return np.maximum(d.reshape(len(pa), SPHERES, len(pb), SPHERES).min(axis=(1, 3)), 0.0)
-
-
 def _hull_ok(m: trimesh.Trimesh) -> bool:
     try:
         h = m.convex_hull
@@ -157,7 +138,7 @@ class Body:
 
     __slots__ = (
         "name", "robot", "link", "mesh", "bvh", "obj", "hull_v", "hull_obj", "convex", "center", "radius",
-        "_R", "_t", "ver", "src", "_tf_ver", "_vw_ver", "_sw_ver", "_pt", "children", "sph_c", "sph_r", "_vw", "_sw",
+        "_R", "_t", "ver", "src", "_tf_ver", "_vw_ver", "_pt", "children", "sph_c", "sph_r", "_vw",
     )  # fmt: skip
 
     def __init__(self, name: str, robot: str | None, link: str, mesh: trimesh.Trimesh, src: Body | None = None):
@@ -182,10 +163,9 @@ class Body:
         self._R, self._t = _EYE3.copy(), np.zeros(3)
         self.ver = 0
         self.src = src if src is not None else self
-        self._tf_ver = self._vw_ver = self._sw_ver = -1
+        self._tf_ver = self._vw_ver = -1
         self.children: list[Body] | None = None
         self._vw = None
-        self._sw = None
         self._pt = fcl.CollisionObject(fcl.Sphere(0.0), fcl.Transform())
 
     @property
@@ -233,9 +213,6 @@ class Body:
         self._tf_ver = -1
         return worst
 
-    def leaves(self) -> int:
-        return 1 if not self.children else sum(c.leaves() for c in self.children)
-
     def sync(self):
         s = self.src
         if self._tf_ver != s.ver:
@@ -243,17 +220,6 @@ class Body:
             self.obj.setTransform(tf)
             self.hull_obj.setTransform(tf)
             self._tf_ver = s.ver
-
-    def world_spheres(self) -> np.ndarray:
-        s = self.src
-        if self._sw_ver != s.ver:
-            self._sw = self.sph_c @ s._R.T + s._t
-            self._sw_ver = s.ver
-        return self._sw
-
-    def world_center(self) -> np.ndarray:
-        s = self.src
-        return s._R @ self.center + s._t
 
     def world_hull(self) -> np.ndarray:
         """Hull vertices in the cell frame (cached per pose)."""
@@ -555,7 +521,8 @@ class Scene:
         return QueryResult(r.distance, best, r.other, r.point, r.other_point, per_link, stats)
 
     def _bounds0(self, own: list[Body], others: list[Body]) -> np.ndarray:
-        """_sphere_bounds(own, others) for whole bodies, from the scene's pose arrays in one pass."""
+        """Lower bound for every (own, other) pair of whole bodies, the closest pair of their covering spheres,
+        from the scene's pose arrays in one pass."""
         key = (tuple(b.name for b in own), tuple(b.name for b in others))
         g = self._geo.get(key)
         if g is None:

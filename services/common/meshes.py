@@ -30,15 +30,6 @@ def sphere(radius: float, subdivisions: int = 3) -> trimesh.Trimesh:
     return m
 
 
-def capsule(radius: float, length: float) -> trimesh.Trimesh:
-    c = cylinder(radius, length)
-    a = sphere(radius)
-    b = sphere(radius)
-    a.apply_translation([0, 0, length / 2])
-    b.apply_translation([0, 0, -length / 2])
-    return trimesh.util.concatenate([c, a, b])
-
-
 def _placed(mesh: trimesh.Trimesh, xyz=(0, 0, 0), rot: np.ndarray | None = None) -> trimesh.Trimesh:
     m = mesh.copy()
     t = np.eye(4)

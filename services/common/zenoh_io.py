@@ -143,24 +143,6 @@ class Inbox:
                 pass
 
 
-class RateLimitedLog:
-    """One stderr line per kind of problem per interval, with how many were suppressed."""
-
-    def __init__(self, prefix: str, interval_s: float = 5.0):
-        self.prefix = prefix
-        self.interval = interval_s
-        self._last: dict[str, float] = {}
-        self._count: dict[str, int] = {}
-
-    def __call__(self, kind: str, message: str, now_s: float) -> None:
-        n = self._count.get(kind, 0) + 1
-        self._count[kind] = n
-        last = self._last.get(kind)
-        if last is None or now_s - last >= self.interval:
-            self._last[kind] = now_s
-            warn(f"{self.prefix}: {message} ({n} {kind} so far)")
-
-
 def stop_flag():
     """A flag set by SIGTERM/SIGINT, for a loop to end cleanly."""
     import signal

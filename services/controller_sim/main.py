@@ -8,6 +8,7 @@ import signal
 import sys
 import time
 
+from services.common.cliargs import positive
 from services.common.zenoh_io import add_zenoh_arguments
 
 MAX_CATCH_UP = 50  # ticks run back to back after a stall before the rest are skipped
@@ -18,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, required=True, help="TCP port to serve the ASCII protocol on")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--tick-hz", type=_rate, default=500.0, metavar="HZ", help="controller tick rate (default 500)")
-    p.add_argument("--override-ramp", type=_positive, default=4.0, metavar="PER_S",
+    p.add_argument("--override-ramp", type=positive, default=4.0, metavar="PER_S",
                    help="fastest change of the applied override, fraction per second (default 4.0: 0 to 100%% in 0.25 s)")
     p.add_argument("--truth", action="store_true", help="publish SimTruth (joints of every robot) every tick")
     p.add_argument("--no-obstacles", action="store_true", help="do not play the cell's scripted dynamic obstacles")
@@ -28,18 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
 
 
-def _positive(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not (v > 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {s}")
-    return v
-
-
 def _rate(s: str) -> float:
-    v = _positive(s)
+    v = positive(s)
     if v > 20000:
         raise argparse.ArgumentTypeError(f"at most 20000 Hz, got {s}")
     return v

@@ -7,13 +7,13 @@ import signal
 import sys
 import time
 
+from services.common.cliargs import non_negative, positive
 from services.common.zenoh_io import add_zenoh_arguments
 from services.decider.core import APPROACH, DEADBAND, LAWS, POLICIES
 
 WAKE_S = 0.002  # longest the loop waits with nothing to read: bounds the jitter of deadline HOLDs
 BATCH = 64  # samples handled before the deadlines are checked again
 CLOSEST, RESUME, JOINTS = range(3)
-LOG_INTERVAL_NS = 5_000_000_000
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -24,64 +24,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--law", choices=LAWS, help="override law; default: the cell's policy.law")
     p.add_argument("--approach", choices=APPROACH, default="own",
                    help="approaching = own link closes the gap (default, the paper's) or the gap closes at all (relative)")
-    p.add_argument("--deadband", type=_nonneg, default=DEADBAND, metavar="M/S",
+    p.add_argument("--deadband", type=non_negative, default=DEADBAND, metavar="M/S",
                    help=f"closing speeds up to this are not approaching (default {DEADBAND:g})")
-    p.add_argument("--deadline", type=_positive, metavar="S",
+    p.add_argument("--deadline", type=positive, metavar="S",
                    help="hold a robot with no Closest for this long (default: the cell's policy.deadline_s, at least 2 cycles)")
-    p.add_argument("--max-age", type=_nonneg, metavar="S",
+    p.add_argument("--max-age", type=non_negative, metavar="S",
                    help="hold on a Closest whose joint stamp is older than this (default: the cell's max_pose_age_s; "
                         "0 turns the check off, for a controller clock not synchronised to this host)")
     add_zenoh_arguments(p)
-
-
-def _number(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if v != v or v in (float("inf"), float("-inf")):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {s}")
-    return v
-
-
-def _positive(s: str) -> float:
-    v = _number(s)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {s}")
-    return v
-
-
-def _nonneg(s: str) -> float:
-    v = _number(s)
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {s}")
-    return v
 
 
 def _err(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-class _Limiter:
-    """At most one line per kind per interval, saying how many were held back."""
-
-    def __init__(self):
-        self._last: dict[str, int] = {}
-        self._held: dict[str, int] = {}
-
-    def line(self, kind: str, message: str, now_ns: int) -> str | None:
-        last = self._last.get(kind)
-        if last is not None and now_ns - last < LOG_INTERVAL_NS:
-            self._held[kind] = self._held.get(kind, 0) + 1
-            return None
-        self._last[kind] = now_ns
-        held = self._held.pop(kind, 0)
-        return message + (f" (and {held} more since the last report)" if held else "")
-
-
 def run(args: argparse.Namespace) -> int:
-    import zenoh
-
     from protocol import keys
     from protocol.errors import ProtocolError
     from protocol.messages import Closest, decode
@@ -123,7 +80,9 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.append(True))
 
-    limiter = _Limiter()
+    from services.common.loglimit import LogLimiter
+
+    limiter = LogLimiter()
     rejected: dict[str, int] = {}
 
     def reject(kind: str, key: str, problem: str, now: int) -> None:

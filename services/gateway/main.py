@@ -10,6 +10,7 @@ import socket
 import sys
 import time
 
+from services.common.cliargs import positive
 from services.common.zenoh_io import add_zenoh_arguments
 
 IDLE_WAKE_S = 0.01  # longest the loop sleeps with nothing due (deadlines, reconnects are checked then)
@@ -23,10 +24,10 @@ OVERRIDE_QUEUE = 256  # Zenoh ring: when full the oldest override goes, and only
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("cell", metavar="CELL", help="cell file (YAML)")
     p.add_argument("--controller", required=True, type=_hostport, metavar="HOST:PORT", help="controller (or `cellguard sim`) address")
-    p.add_argument("--rate", type=_positive, metavar="HZ", help="poll rate (default: the cell's rate_hz)")
+    p.add_argument("--rate", type=positive, metavar="HZ", help="poll rate (default: the cell's rate_hz)")
     p.add_argument("--deadline-cycles", type=_cycles, default=5, metavar="N",
                    help="hold a robot when no override for one of the last N cycles arrived within N cycles (default 5)")
-    p.add_argument("--reply-timeout", type=_positive, default=0.25, metavar="S",
+    p.add_argument("--reply-timeout", type=positive, default=0.25, metavar="S",
                    help="a controller reply later than this drops the connection and reconnects (default 0.25)")
     add_zenoh_arguments(p)
 
@@ -37,16 +38,6 @@ def _hostport(s: str) -> tuple[str, int]:
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {s!r}")
     return host, int(port)
-
-
-def _positive(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not (0 < v < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {s}")
-    return v
 
 
 def _cycles(s: str) -> int:
@@ -165,13 +156,12 @@ def _strerror(err: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    import zenoh
-
     from protocol import ascii as A
     from protocol import keys
     from services.common.cell import CellError, load_cell
     from services.common.zenoh_io import Outbox, instance_id, open_session
-    from services.gateway.core import Gateway, LogLimiter
+    from services.common.loglimit import LogLimiter
+    from services.gateway.core import Gateway
 
     try:
         cell = load_cell(args.cell)

@@ -54,7 +54,7 @@ class RunLog:
             for c in sorted(self.received)[:1024]:
                 del self.received[c]
         r.state, r.override_applied = m.state, m.override
-        if m.state in ("RUN", "STOPPING", "HOLD") and r.run_ns is None and m.state == "RUN":
+        if m.state == "RUN" and r.run_ns is None:
             r.run_ns = m.stamp_ns
         if m.state == "DONE" and r.done_ns is None:
             r.done_ns = m.stamp_ns

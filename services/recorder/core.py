@@ -727,24 +727,6 @@ def read_info(source) -> TraceInfo:
 # ----------------------------------------------------------------------------- logging
 
 
-class LogLimiter:
-    """At most one line per kind per interval, saying how many were held back."""
-
-    def __init__(self, interval_ns: int = 5_000_000_000):
-        self.interval_ns = interval_ns
-        self._last: dict[str, int] = {}
-        self._held: Counter[str] = Counter()
-
-    def line(self, kind: str, message: str, now_ns: int) -> str | None:
-        last = self._last.get(kind)
-        if last is not None and now_ns - last < self.interval_ns:
-            self._held[kind] += 1
-            return None
-        self._last[kind] = now_ns
-        held = self._held.pop(kind, 0)
-        return message + (f" (and {held} more since the last report)" if held else "")
-
-
 def read_channels(source) -> dict[int, Channel]:
     """The channels of a trace: from the summary when the file is whole (fast), else by scanning what is there."""
     f, close = _open(source)

@@ -55,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     from protocol import keys
     from services.common.cell import CellError, load_cell
     from services.common.zenoh_io import instance_id, open_session
-    from services.recorder.core import LogLimiter, TraceWriter, make_provenance
+    from services.common.loglimit import LogLimiter
+    from services.recorder.core import TraceWriter, make_provenance
 
     try:
         cell = load_cell(args.cell)

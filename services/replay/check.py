@@ -9,7 +9,6 @@ distances equal to 1e-9 m. The cell comes from the trace itself.
 
 from __future__ import annotations
 
-import math
 from collections import defaultdict
 from dataclasses import dataclass, field
 

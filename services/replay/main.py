@@ -7,6 +7,7 @@ import signal
 import sys
 import time
 
+from services.common.cliargs import non_negative
 from services.common.zenoh_io import add_zenoh_arguments
 
 SLEEP_MAX_S = 0.05  # longest single sleep, so a stop signal is seen promptly
@@ -15,7 +16,7 @@ LINGER_S = 0.2  # after the last put, before closing: lets the transport deliver
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", metavar="FILE.mcap", help="trace written by `cellguard record` (a cut one too)")
-    p.add_argument("--speed", type=_speed, default=1.0, metavar="X",
+    p.add_argument("--speed", type=non_negative, default=1.0, metavar="X",
                    help="time scale: 2 = twice as fast, 0 = as fast as possible (default 1)")
     p.add_argument("--only", action="append", default=[], metavar="KEYEXPR",
                    help="republish only topics matching this Zenoh key expression (repeatable), e.g. 'cellguard/two_arm/robot/*/joints'")
@@ -30,18 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
 
 
-def _speed(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not (0 <= v < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {s}")
-    return v
-
-
 def _seconds(s: str) -> float:
-    v = _speed(s)
+    v = non_negative(s)
     if v > 60:
         raise argparse.ArgumentTypeError(f"at most 60 s, got {s}")
     return v

@@ -6,6 +6,7 @@ import argparse
 import sys
 import time
 
+from services.common.cliargs import positive
 from services.common.zenoh_io import add_zenoh_arguments
 
 RESEND_S = 0.25  # the request is resent (same stamp: the decider acts once) until released or timed out
@@ -15,20 +16,10 @@ FIRST_OVERRIDE_S = 2.0  # how long to wait for the robot's current override befo
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("cell", metavar="CELL", help="cell file (YAML)")
     p.add_argument("robot", metavar="ROBOT", help="robot id in the cell")
-    p.add_argument("--timeout", type=_positive, default=3.0, metavar="S",
+    p.add_argument("--timeout", type=positive, default=3.0, metavar="S",
                    help="how long to wait for the robot's override to show the release (default 3)")
     p.add_argument("--source", metavar="NAME", help="who asks, recorded with the request (default cellguard-resume@<host>-<pid>)")
     add_zenoh_arguments(p)
-
-
-def _positive(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not (0 < v < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {s}")
-    return v
 
 
 def _err(msg: str) -> None:

@@ -122,8 +122,8 @@ class Worker:
             if js is not None and js.cycle > cycle:
                 js = None  # newer than ours: not this cycle's pose (our own newer joints arrive next)
             if js is None or js.cycle < cycle - self.MAX_LAG_CYCLES:
-                unknown.append(r.id)
-                self.scene.set_enabled_robot(r.id, r.id == self.robot)
+                unknown.append(r.id)  # never our own robot: its joints are this cycle's
+                self.scene.set_enabled_robot(r.id, False)
                 continue
             self.scene.set_enabled_robot(r.id, True)
             self.scene.set_robot(r.id, js.positions)
@@ -139,7 +139,6 @@ class Worker:
                 self.scene.set_enabled(name, True)
                 self.scene.set_obstacle(oid, pose.T)
                 poses[oid] = pose.stamp_ns
-        unknown = [u for u in unknown if u != self.robot]
         try:
             res = self.scene.query(self.robot, self.links)
         except ValueError:

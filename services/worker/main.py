@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import deque
 
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import JointState, ObstaclePose, decode
 from services.common.cell import CellError, load_cell
-from services.common.zenoh_io import Inbox, Outbox, RateLimitedLog, add_zenoh_arguments, instance_id, liveliness_token, open_session, stop_flag
+from services.common.loglimit import LogLimiter
+from services.common.zenoh_io import Inbox, Outbox, add_zenoh_arguments, warn, instance_id, liveliness_token, open_session, stop_flag
 
 JOINTS, POSE = 0, 1
 
@@ -54,10 +56,16 @@ def run(args) -> int:
     out = Outbox(session)
     token = liveliness_token(session, keys.alive(cell.name, "worker", f"{args.robot}-{worker.shard}-{instance_id()}"))
     key = keys.distance(cell.name, args.robot, worker.shard)
-    log = RateLimitedLog(f"worker {args.robot}/{worker.shard}")
+    limiter = LogLimiter()
+
+    def log(kind: str, message: str) -> None:
+        line = limiter.line(kind, f"worker {args.robot}/{worker.shard}: " + message, time.monotonic_ns())
+        if line:
+            warn(line)
+
     print(f"worker {args.robot} shard {worker.shard} ready: {len(worker.links)} links", flush=True)
     reports = 0
-    held: list[tuple[int, int]] = []  # (own joints received -> report published, compute) per report
+    held: deque[tuple[int, int]] = deque(maxlen=20_000)  # (own joints received -> report published, compute), the latest
     try:
         wait = 0.2
         while not stop.is_set():
@@ -71,9 +79,9 @@ def run(args) -> int:
                     else:
                         why = worker.on_obstacle(decode(sample.payload.to_bytes(), ObstaclePose))
                     if why:
-                        log("refused", f"{sample.key_expr}: {why}", time.monotonic())
+                        log("refused", f"{sample.key_expr}: {why}")
                 except ProtocolError as exc:
-                    log("malformed", f"{sample.key_expr}: {exc}", time.monotonic())
+                    log("malformed", f"{sample.key_expr}: {exc}")
                 item = inbox.get_nowait()
             now = time.monotonic_ns()
             if worker.ready(now):
@@ -96,7 +104,7 @@ def run(args) -> int:
     if held:
         import numpy as np
 
-        a = np.array(held[len(held) // 10:] or held, dtype=float) / 1e6
+        a = np.array(list(held)[len(held) // 10:] or list(held), dtype=float) / 1e6
         timing = (f"; in the worker p50 {np.median(a[:, 0]):.2f} ms p99 {np.percentile(a[:, 0], 99):.2f} ms"
                   f" (compute p50 {np.median(a[:, 1]):.2f} ms)")
     print(f"worker {args.robot}/{worker.shard}: {reports} reports, {worker.state.rejected} inputs refused{timing}", flush=True)
