@@ -153,3 +153,84 @@ def test_unchanged_scene_returns_the_same_answer_and_a_move_recomputes(two_arm):
     moved = two_arm.query("ur5")
     assert moved is not first
     assert abs(moved.distance - two_arm.exhaustive("ur5").distance) <= TOL
+
+
+def _program_steps(cell, t0, t1, dt):
+    from services.common.program import trajectory
+
+    trajs = {r.id: trajectory(r) for r in cell.robots}
+    return [{r.id: trajs[r.id].position(t) for r in cell.robots} for t in np.arange(t0, t1, dt)]
+
+
+def test_consecutive_cycles_with_memory_equal_exhaustive(two_arm):
+    """Cycle after cycle (bounds carried over from the last query) through the approach and the contact of the
+    two arms, then a jump to a far pose: every per-link minimum equals the exhaustive loop."""
+    steps = _program_steps(two_arm.cell, 3.6, 4.6, 0.004)
+    steps.append({r.id: r.program.waypoints[0].q for r in two_arm.cell.robots})
+    steps += _program_steps(two_arm.cell, 4.6, 4.64, 0.004)
+    contacts = checked = 0
+    for k, q in enumerate(steps):
+        for rid, v in q.items():
+            two_arm.set_robot(rid, v)
+        for r in two_arm.cell.robots:
+            if k % 4 == 0 or k >= len(steps) - 11:
+                got, _ = assert_equal_to_exhaustive(two_arm, r.id)
+                assert_witnesses(two_arm, r.id, got)
+                contacts += got.distance == 0.0
+                checked += 1
+            else:
+                two_arm.query(r.id)  # memory builds up between the checked cycles too
+    assert 0 < contacts < checked - 10  # the sequence passes through contact and well out of it
+
+
+def test_memory_saves_work_and_changes_no_result(two_arm):
+    steps = _program_steps(two_arm.cell, 3.5, 3.8, 0.004)
+    warm, cold = {"hull": 0}, {"hull": 0}
+    for q in steps:
+        for rid, v in q.items():
+            two_arm.set_robot(rid, v)
+        a = two_arm.query("ur10")
+        two_arm.forget()
+        b = two_arm.query("ur10")
+        warm["hull"] += a.stats["hull"]
+        cold["hull"] += b.stats["hull"]
+        assert {k: v.distance for k, v in a.links.items()} == pytest.approx({k: v.distance for k, v in b.links.items()}, abs=TOL)
+        assert (a.link, a.other) == (b.link, b.other)
+    assert warm["hull"] < 0.8 * cold["hull"], (warm, cold)
+
+
+def test_motion_bound_covers_every_point(two_arm):
+    """The bound on how far a body or part moved holds for every vertex, for small and large moves."""
+    rng = np.random.default_rng(3)
+    cell = two_arm.cell
+    for scale in (1e-4, 1e-2, 1.0, 3.0):
+        for r in cell.robots:
+            two_arm.set_robot(r.id, random_q(r, rng))
+        R0, t0 = two_arm._Rs.copy(), two_arm._ts.copy()
+        before = {b.slot: b.mesh.vertices @ b.R.T + b.t for b in two_arm._all}
+        for r in cell.robots:
+            q = np.array(two_arm._q.get(r.id) or r.program.waypoints[0].q)
+            two_arm.set_robot(r.id, q + rng.normal(scale=scale, size=len(q)))
+        move = two_arm._motion(R0, t0)
+        for b in two_arm._all:
+            after = b.mesh.vertices @ b.R.T + b.t
+            worst = np.max(np.linalg.norm(after - before[b.slot], axis=1))
+            assert worst <= move[b.slot], (b.name, scale, worst, move[b.slot])
+            assert move[b.slot] <= worst * 2.0 + 1e-6 or scale >= 1.0  # and it is not uselessly loose for small moves
+
+
+def test_consecutive_cycles_with_a_moving_obstacle_equal_exhaustive(panel):
+    from services.common.program import motion_pose, trajectory
+
+    cell = panel.cell
+    r = cell.robots[0]
+    traj = trajectory(r)
+    clamp = next(o for o in cell.obstacles if o.motion)
+    for k, t in enumerate(np.arange(0.0, traj.duration, 0.02)):
+        panel.set_robot(r.id, traj.position(t))
+        panel.set_obstacle(clamp.id, motion_pose(clamp.motion, t))
+        if k % 3 == 0:
+            got, _ = assert_equal_to_exhaustive(panel, r.id)
+            assert_witnesses(panel, r.id, got)
+        else:
+            panel.query(r.id)

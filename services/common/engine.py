@@ -44,6 +44,7 @@ from services.common.robot import TOOL_LINK, RobotModel
 CERT_TOL = 5e-10  # m: certified hull values are within this of the BVH distance
 SURFACE_TOL = 1e-10  # m: a hull witness point this close to the mesh is on its surface
 _EYE3 = np.eye(3)
+_INV_SQRT2 = 1.0 / math.sqrt(2.0)
 
 
 def obstacle_mesh(o: ObstacleSpec) -> trimesh.Trimesh:
@@ -59,6 +60,7 @@ def obstacle_mesh(o: ObstacleSpec) -> trimesh.Trimesh:
     return m
 
 
+PLAN_AGE = 8  # a pair is split from memory this many queries in a row before its hulls are asked again
 TREE_DEPTH = 3  # levels of parts below a whole mesh
 LEAF_FACES = 64  # parts are split until they have at most this many triangles
 SPLIT_WAYS = 4  # clusters of the first split
@@ -138,7 +140,7 @@ class Body:
 
     __slots__ = (
         "name", "robot", "link", "mesh", "bvh", "obj", "hull_v", "hull_obj", "convex", "center", "radius",
-        "_R", "_t", "ver", "src", "_tf_ver", "_vw_ver", "_pt", "children", "sph_c", "sph_r", "_vw",
+        "_R", "_t", "ver", "src", "_tf_ver", "_vw_ver", "_pt", "children", "sph_c", "sph_r", "_vw", "slot",
     )  # fmt: skip
 
     def __init__(self, name: str, robot: str | None, link: str, mesh: trimesh.Trimesh, src: Body | None = None):
@@ -167,6 +169,7 @@ class Body:
         self.children: list[Body] | None = None
         self._vw = None
         self._pt = fcl.CollisionObject(fcl.Sphere(0.0), fcl.Transform())
+        self.slot = -1  # this body's row in the scene's arrays of every body and part
 
     @property
     def R(self) -> np.ndarray:
@@ -428,6 +431,16 @@ class Scene:
             b._R, b._t = self._Rs[i], self._ts[i]
         self._sph_c = np.array([b.sph_c for b in bodies])
         self._sph_r = np.array([b.sph_r for b in bodies])
+        # Every body and part by slot, with its local bounding sphere, for the motion bounds
+        # that let a pair's lower bound from the last query serve again (see _motion).
+        self._all: list[Body] = []
+        for b in bodies:
+            self._number(b)
+        self._part_src = np.array([self._index[b.src.name] for b in self._all])
+        self._part_c = np.array([b.center for b in self._all])
+        self._part_r = np.array([b.radius for b in self._all])
+        # query key -> (poses at that query, ({(slot, slot): proven lower bound}, {(slot, slot): split}))
+        self._memory: dict = {}
         self._geo: dict[tuple, tuple] = {}
         for r in cell.robots:
             self.set_robot(r.id, r.program.waypoints[0].q)
@@ -436,6 +449,12 @@ class Scene:
         whole = Body(name, robot, link, mesh)
         whole.build_tree()
         self.whole[name] = whole
+
+    def _number(self, b: Body) -> None:
+        b.slot = len(self._all)
+        self._all.append(b)
+        for c in b.children or ():
+            self._number(c)
 
     def _names(self, rid: str) -> list[str]:
         return [f"{rid}:{ln}" for ln in self.models[rid].links]
@@ -505,20 +524,46 @@ class Scene:
         hit = self._answers.get(ckey)
         if hit is not None and hit[0] == self._gen:
             return hit[1]
-        res = self._query(rid, links)
+        res = self._query(rid, links, ckey)
         self._answers[ckey] = (self._gen, res)
         return res
 
-    def _query(self, rid: str, links=None) -> QueryResult:
+    def _query(self, rid: str, links, ckey) -> QueryResult:
         own, others = self.own(rid, links), self.others(rid)
         if not others:
             raise ValueError(f"robot {rid}: nothing else in the cell to measure against")
         lb0 = self._bounds0(own, others).tolist()
         stats = {"pairs": len(own) * len(others), "hull": 0, "certified": 0, "split": 0, "exact": 0, "cached": 0}
-        per_link = {a.link: self._link_min(a, others, lb0[i], stats) for i, a in enumerate(own)}
+        mem = self._memory.get(ckey)
+        memory, move = (({}, {}), None) if mem is None else (mem[2], self._motion(mem[0], mem[1]))
+        learned: tuple = ({}, {})
+        per_link = {a.link: self._link_min(a, others, lb0[i], stats, memory, move, learned) for i, a in enumerate(own)}
+        self._memory[ckey] = (self._Rs.copy(), self._ts.copy(), learned)
         best = min(per_link, key=lambda ln: per_link[ln].distance)
         r = per_link[best]
         return QueryResult(r.distance, best, r.other, r.point, r.other_point, per_link, stats)
+
+    def forget(self) -> None:
+        """Drop what past queries learned (bounds, splits, answers): the next query starts cold, with the same results."""
+        self._memory.clear()
+        self._answers.clear()
+
+    def _motion(self, R0: np.ndarray, t0: np.ndarray) -> list[float]:
+        """By slot: how far any point of a body or part can have moved since the whole bodies had poses (R0, t0).
+
+        A point x of a part within its local sphere (c, r) moves by |dR x + dt| <= |dR|_2 r + |dR c + dt|.
+        For rotations |R1 - R0|_2 = |R1 - R0|_F / sqrt(2); the Frobenius norm itself caps it, and a margin
+        covers rounding and the slight non-orthogonality of computed rotations.
+        """
+        dR = self._Rs - R0
+        dt = self._ts - t0
+        F = np.sqrt(np.einsum("kij,kij->k", dR, dR))
+        s = np.minimum(F, F * _INV_SQRT2 + 1e-9)
+        src = self._part_src
+        v = np.einsum("kij,kj->ki", dR[src], self._part_c)
+        v += dt[src]
+        d = s[src] * self._part_r + np.sqrt(np.einsum("ki,ki->k", v, v))
+        return (d * (1.0 + 1e-9) + 1e-12).tolist()
 
     def _bounds0(self, own: list[Body], others: list[Body]) -> np.ndarray:
         """Lower bound for every (own, other) pair of whole bodies, the closest pair of their covering spheres,
@@ -551,15 +596,45 @@ class Scene:
         m = d2.reshape(SPHERES, no, SPHERES * nt).min(axis=0).reshape(no, SPHERES, nt).min(axis=1)
         return np.maximum(m, 0.0, out=m)
 
-    def _link_min(self, link: Body, others: list[Body], lb0: list, stats: dict) -> PairResult:
+    def _link_min(self, link: Body, others: list[Body], lb0: list, stats: dict, memory: tuple, move, learned: tuple) -> PairResult:
         # Best-first over bounds that only grow: 0 sphere, 1 hull support gap, then either a
         # certified hull value, a split into parts, or (leaves) the exact BVH distance. A pair
         # is refined only while its bound is the smallest left, so the work stops once the
         # best exact value is no worse than every remaining bound.
-        heap = [(x, 0, j, link, others[j], None) for j, x in enumerate(lb0)]
-        tick = len(heap)
-        heapq.heapify(heap)
+        # From the last query (``memory``, None on the first): each pair's proven lower bound,
+        # less how far each side can have moved since (``move``), is a lower bound now too; and
+        # a pair whose hulls could not be certified then is split again without asking its hulls
+        # (for at most PLAN_AGE queries in a row). ``learned`` collects this query's.
+        carried, plans = memory
+        bounds, splits = learned
+        heap = []
         push, pop = heapq.heappush, heapq.heappop
+        tick = 0
+
+        def add(x: Body, y: Body, bound: float) -> None:
+            nonlocal tick
+            key = (x.slot, y.slot)
+            if move is not None:
+                c = carried.get(key)
+                if c is not None:
+                    c -= move[x.slot] + move[y.slot]
+                    if c > bound:
+                        bound = c
+            bounds[key] = bound
+            heap.append((bound, 0, tick, x, y, None))
+            tick += 1
+
+        def split(a: Body, b: Body, bound: float, sa: bool, sb: bool, age: int) -> None:
+            stats["split"] += 1
+            splits[(a.slot, b.slot)] = (sa, sb, age)
+            for x in a.children if sa else (a,):
+                for y in b.children if sb else (b,):
+                    add(x, y, bound)
+            heapq.heapify(heap)
+
+        for j, x in enumerate(lb0):
+            add(link, others[j], x)
+        heapq.heapify(heap)
         best = math.inf
         found = None
         while heap:
@@ -567,9 +642,14 @@ class Scene:
             if bound >= best:
                 break
             if level == 0:
+                plan = plans.get((a.slot, b.slot))
+                if plan is not None and plan[2] < PLAN_AGE:
+                    split(a, b, bound, plan[0], plan[1], plan[2] + 1)
+                    continue
                 lb, hull = self._hull_bound(a, b, stats)
                 if lb < bound:
                     lb = bound
+                bounds[(a.slot, b.slot)] = lb
                 if lb < best:
                     push(heap, (lb, 1, tick, a, b, hull))
                     tick += 1
@@ -602,11 +682,7 @@ class Scene:
                 push(heap, (bound, 2, tick, a, b, None))
                 tick += 1
                 continue
-            stats["split"] += 1
-            for x in pa if sa else (a,):
-                for y in pb if sb else (b,):
-                    push(heap, (bound, 0, tick, x, y, None))
-                    tick += 1
+            split(a, b, bound, sa, sb, 0)
         d, b, p, q = found
         return PairResult(d, b.name, tuple(map(float, p)), tuple(map(float, q)))
 
