@@ -2,7 +2,10 @@
 
 Starts a Zenoh router, one worker per robot and the aggregator as real processes; this
 process publishes the joints of every robot each cycle (along the programs, at full speed)
-and times the arrival of each robot's Closest for that cycle. Prints median and p99.
+and times each robot's Closest for that cycle. "Published" is the Zenoh timestamp the
+publishing session puts on a sample (the services run with timestamping enabled through a
+Zenoh config file, as any deployment can); "received" is when this process got the sample,
+one hop later. Prints median and p99 of both, and where the time goes.
 usage: python bench/bench_distance_latency.py [CELL] [--seconds S] [--rate HZ]
 """
 
@@ -13,6 +16,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -49,31 +53,45 @@ def main() -> int:
     cell = load_cell(a.cell)
     rate = a.rate or cell.rate_hz
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    zconf = Path(tempfile.mkdtemp(prefix="cellguard-bench-")) / "zenoh.json5"
+    zconf.write_text('{mode: "peer", timestamping: {enabled: true}}\n')
     procs = [start(["router", "--listen", endpoint], "router listening")]
     try:
         for r in cell.robots:
-            procs.append(start(["worker", a.cell, "--robot", r.id, "--connect", endpoint], "ready"))
-        procs.append(start(["aggregator", a.cell, "--connect", endpoint], "aggregator ready"))
-        z = zenoh.open(make_config(None, [endpoint], [], "peer"))
-        sent: dict[int, int] = {}
-        got: dict[str, dict[int, int]] = {r.id: {} for r in cell.robots}
+            procs.append(start(["worker", a.cell, "--robot", r.id, "-c", str(zconf), "--connect", endpoint], "ready"))
+        procs.append(start(["aggregator", a.cell, "-c", str(zconf), "--connect", endpoint], "aggregator ready"))
+        z = zenoh.open(make_config(str(zconf), [endpoint], [], "peer"))
+        sent: dict[int, int] = {}  # cycle -> published (the first robot's joints)
+        got: dict[str, dict[int, int]] = {r.id: {} for r in cell.robots}  # received
+        pub_at: dict[str, dict[int, int]] = {r.id: {} for r in cell.robots}  # published
         complete = {r.id: 0 for r in cell.robots}
 
+        def published(s) -> int:
+            return s.timestamp.get_time_as_ntp64().as_nanos()
+
         def on_closest(s):
-            t = time.perf_counter_ns()
+            t = time.time_ns()
             c = decode(s.payload.to_bytes(), Closest)
             got[c.robot][c.cycle] = t
+            pub_at[c.robot][c.cycle] = published(s)
             complete[c.robot] += c.complete
 
         reports: dict[tuple[str, int], tuple[int, int]] = {}
 
         def on_report(s):
-            t = time.perf_counter_ns()
             rep = decode(s.payload.to_bytes(), DistanceReport)
-            reports[(rep.robot, rep.cycle)] = (t, rep.compute_ns)
+            reports[(rep.robot, rep.cycle)] = (published(s), rep.compute_ns)
+
+        first = cell.robots[0].id
+
+        def on_joints(s):
+            js = decode(s.payload.to_bytes(), JointState)
+            if js.robot == first:
+                sent[js.cycle] = published(s)
 
         sub = z.declare_subscriber(keys.all_closest(cell.name), on_closest)
         sub2 = z.declare_subscriber(keys.all_distances(cell.name), on_report)
+        sub3 = z.declare_subscriber(keys.all_joints(cell.name), on_joints)
         pubs = {r.id: z.declare_publisher(keys.joints(cell.name, r.id)) for r in cell.robots}
         time.sleep(1.0)
         trajs = {r.id: trajectory(r) for r in cell.robots}
@@ -90,13 +108,12 @@ def main() -> int:
                 msg = JointState(cell=cell.name, robot=r.id, cycle=cycle, stamp_ns=stamp, received_ns=stamp, positions=tuple(map(float, q)),
                                  velocities=tuple(map(float, qd)), override=1.0, state="RUN")
                 pubs[r.id].put(encode(msg))
-            sent[cycle] = time.perf_counter_ns()  # the last robot's joints are out
             next_t = t0 + (cycle + 1) * period
             while (d := next_t - time.perf_counter()) > 0:
                 time.sleep(min(d, 0.001))
         time.sleep(0.5)
-        sub.undeclare()
-        sub2.undeclare()
+        for x in (sub, sub2, sub3):
+            x.undeclare()
         z.close()
     finally:
         for p in reversed(procs):  # the router last
@@ -108,17 +125,29 @@ def main() -> int:
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
     warm = int(rate)  # skip the first second
-    lat = {rid: np.array([(got[rid][c] - sent[c]) / 1e6 for c in sent if c >= warm and c in got[rid]]) for rid in got}
-    both = np.array([(max(got[r][c] for r in got) - sent[c]) / 1e6 for c in sent if c >= warm and all(c in got[r] for r in got)])
-    print(f"cell {cell.name}: {n} cycles at {rate:g} Hz; JointState published -> Closest published")
-    for rid, v in lat.items():
-        print(f"  {rid:6s} median {np.median(v):.3f} ms  p99 {np.percentile(v, 99):.3f} ms  ({len(v)} of {n - warm} cycles answered, {complete[rid]} complete)")
+    cycles = [c for c in sorted(sent) if c >= warm]
+
+    def pct(v) -> str:
+        v = np.asarray(v, dtype=float) / 1e6
+        return f"median {np.median(v):.3f} ms  p99 {np.percentile(v, 99):.3f} ms" if len(v) else "no samples"
+
+    print(f"cell {cell.name}: {n} cycles at {rate:g} Hz")
+    print("JointState published -> Closest published:")
     for rid in got:
-        w = np.array([(reports[(rid, c)][0] - sent[c]) / 1e6 for c in sent if c >= warm and (rid, c) in reports])
-        comp = np.array([reports[(rid, c)][1] / 1e6 for c in sent if c >= warm and (rid, c) in reports])
-        agg = np.array([(got[rid][c] - reports[(rid, c)][0]) / 1e6 for c in sent if c >= warm and (rid, c) in reports and c in got[rid]])
-        print(f"  {rid:6s} joints -> report median {np.median(w):.3f} ms (compute {np.median(comp):.3f} ms), report -> closest median {np.median(agg):.3f} ms")
-    print(f"  both   median {np.median(both):.3f} ms  p99 {np.percentile(both, 99):.3f} ms")
+        v = [pub_at[rid][c] - sent[c] for c in cycles if c in pub_at[rid]]
+        print(f"  {rid:6s} {pct(v)}  ({len(v)} of {n - warm} cycles answered, {complete[rid]} complete)")
+    both = [max(pub_at[r][c] for r in got) - sent[c] for c in cycles if all(c in pub_at[r] for r in got)]
+    print(f"  both   {pct(both)}")
+    print("JointState published -> Closest received here (one hop more):")
+    both_rx = [max(got[r][c] for r in got) - sent[c] for c in cycles if all(c in got[r] for r in got)]
+    print(f"  both   {pct(both_rx)}")
+    print("where the time goes (medians): joints published -> report published (compute) | report -> closest published")
+    for rid in got:
+        keys_ = [c for c in cycles if (rid, c) in reports and c in pub_at[rid]]
+        w = np.median([reports[(rid, c)][0] - sent[c] for c in keys_]) / 1e6
+        comp = np.median([reports[(rid, c)][1] for c in keys_]) / 1e6
+        agg = np.median([pub_at[rid][c] - reports[(rid, c)][0] for c in keys_]) / 1e6
+        print(f"  {rid:6s} {w:.3f} ms ({comp:.3f} ms) | {agg:.3f} ms")
     return 0
 
 

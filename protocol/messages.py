@@ -170,11 +170,35 @@ _decoders = {cls: msgspec.json.Decoder(cls) for cls in MESSAGE_TYPES.values()}
 _version_probe = msgspec.json.Decoder(dict[str, Any])
 
 
+def _all_finite(value: Any) -> bool:
+    """True when every number in a message is finite (the common case, checked without building paths)."""
+    t = type(value)
+    if t is float:
+        return _isfinite(value)
+    if t is dict:
+        value = value.values()
+    elif isinstance(value, msgspec.Struct):
+        value = _astuple(value)
+    elif t is not tuple and t is not list:
+        return True
+    for v in value:
+        if type(v) is float:
+            if not _isfinite(v):
+                return False
+        elif type(v) in _SCALARS:
+            continue
+        elif not _all_finite(v):
+            return False
+    return True
+
+
 def _finite(value: Any, path: str) -> None:
+    """Raise a ProtocolError naming the first number that is not finite."""
+    if _all_finite(value):
+        return
     if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ProtocolError(f"{path} is {value!r}: numbers must be finite")
-    elif isinstance(value, (tuple, list)):
+        raise ProtocolError(f"{path} is {value!r}: numbers must be finite")
+    if isinstance(value, (tuple, list)):
         for i, v in enumerate(value):
             _finite(v, f"{path}[{i}]")
     elif isinstance(value, dict):
@@ -183,6 +207,11 @@ def _finite(value: Any, path: str) -> None:
     elif isinstance(value, msgspec.Struct):
         for name in value.__struct_fields__:
             _finite(getattr(value, name), f"{path}.{name}")
+
+
+_isfinite = math.isfinite
+_astuple = msgspec.structs.astuple
+_SCALARS = (str, int, bool, type(None))
 
 
 def encode(msg: Message) -> bytes:

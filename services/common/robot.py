@@ -231,14 +231,21 @@ class RobotModel:
         """
         qd = self._check(qd)
         _, axes = frames if frames is not None else self.frames(q)
-        p = np.asarray(point, dtype=float)
-        v = np.zeros(3)
+        px, py, pz = (float(c) for c in point)
+        vx = vy = vz = 0.0
         for k in self._ancestors[link]:
             j = self._chain[k]
-            rate = qd[j.index] * j.multiplier
+            rate = float(qd[j.index]) * j.multiplier
             axis, origin = axes[k]
+            ax, ay, az = float(axis[0]), float(axis[1]), float(axis[2])
             if j.kind == "revolute":
-                v += rate * np.cross(axis, p - origin)
+                # rate * axis x (p - origin), written out: np.cross costs more than the rest of this call
+                rx, ry, rz = px - float(origin[0]), py - float(origin[1]), pz - float(origin[2])
+                vx += rate * (ay * rz - az * ry)
+                vy += rate * (az * rx - ax * rz)
+                vz += rate * (ax * ry - ay * rx)
             else:
-                v += rate * axis
-        return v
+                vx += rate * ax
+                vy += rate * ay
+                vz += rate * az
+        return np.array([vx, vy, vz])

@@ -120,7 +120,10 @@ class Inbox:
             cb = lambda s, tag=tag: put((tag, s, now()))  # noqa: E731
         else:
             cb = lambda s, tag=tag: put((tag, s))  # noqa: E731
-        self._subs.append(self.session.declare_subscriber(key, cb))
+        import zenoh
+
+        # Run on Zenoh's own thread (not a Python thread per subscriber): one thread switch less per sample.
+        self._subs.append(self.session.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False)))
 
     def get(self, timeout: float):
         """(tag, sample) or None after ``timeout`` seconds."""
