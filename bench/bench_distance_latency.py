@@ -6,7 +6,8 @@ and times each robot's Closest for that cycle. "Published" is the Zenoh timestam
 publishing session puts on a sample (the services run with timestamping enabled through a
 Zenoh config file, as any deployment can); "received" is when this process got the sample,
 one hop later. Prints median and p99 of both, and where the time goes.
-usage: python bench/bench_distance_latency.py [CELL] [--seconds S] [--rate HZ]
+--pin puts each worker on its own CPU (as `cellguard run --pin-workers` does).
+usage: python bench/bench_distance_latency.py [CELL] [--seconds S] [--rate HZ] [--pin]
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from protocol.messages import Closest, DistanceReport, JointState, decode, encod
 from services.common.cell import load_cell  # noqa: E402
 from services.common.program import trajectory  # noqa: E402
 from services.common.zenoh_io import make_config  # noqa: E402
-from services.launcher.main import free_port  # noqa: E402
+from services.launcher.main import free_port, worker_cpus  # noqa: E402
 
 
 def start(args, ready):
@@ -49,6 +50,7 @@ def main() -> int:
     ap.add_argument("cell", nargs="?", default=str(ROOT / "cells" / "two_arm.yaml"))
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rate", type=float, default=None)
+    ap.add_argument("--pin", action="store_true", help="pin each worker to its own CPU")
     a = ap.parse_args()
     cell = load_cell(a.cell)
     rate = a.rate or cell.rate_hz
@@ -57,8 +59,10 @@ def main() -> int:
     zconf.write_text('{mode: "peer", timestamping: {enabled: true}}\n')
     procs = [start(["router", "--listen", endpoint], "router listening")]
     try:
-        for r in cell.robots:
-            procs.append(start(["worker", a.cell, "--robot", r.id, "-c", str(zconf), "--connect", endpoint], "ready"))
+        cpus = worker_cpus(len(cell.robots), os.sched_getaffinity(0)) if a.pin else [None] * len(cell.robots)
+        for r, cpu in zip(cell.robots, cpus):
+            pin = [] if cpu is None else ["--cpus", str(cpu)]
+            procs.append(start(["worker", a.cell, "--robot", r.id, *pin, "-c", str(zconf), "--connect", endpoint], "ready"))
         procs.append(start(["aggregator", a.cell, "-c", str(zconf), "--connect", endpoint], "aggregator ready"))
         z = zenoh.open(make_config(str(zconf), [endpoint], [], "peer"))
         sent: dict[int, int] = {}  # cycle -> published (the first robot's joints)
@@ -131,7 +135,7 @@ def main() -> int:
         v = np.asarray(v, dtype=float) / 1e6
         return f"median {np.median(v):.3f} ms  p99 {np.percentile(v, 99):.3f} ms" if len(v) else "no samples"
 
-    print(f"cell {cell.name}: {n} cycles at {rate:g} Hz")
+    print(f"cell {cell.name}: {n} cycles at {rate:g} Hz, workers {'pinned to CPUs ' + ','.join(map(str, cpus)) if a.pin else 'not pinned'}")
     print("JointState published -> Closest published:")
     for rid in got:
         v = [pub_at[rid][c] - sent[c] for c in cycles if c in pub_at[rid]]

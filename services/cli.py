@@ -25,6 +25,10 @@ VERBS = {
 }
 
 
+# verbs that do a share of every cycle's work, and may be pinned to CPUs (--cpus)
+PINNABLE = {"worker", "aggregator", "decider", "gateway", "sim"}
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The whole parser, or with ``only`` just that verb's options (importing one module, not all)."""
     p = argparse.ArgumentParser(prog="cellguard", description="Exact mesh-distance collision avoidance for robot cells.")
@@ -35,6 +39,10 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         sp.set_defaults(_module=module)
         if only is None or verb == only:
             importlib.import_module(module).add_arguments(sp)
+            if verb in PINNABLE:
+                from services.common.cliargs import add_cpus_argument
+
+                add_cpus_argument(sp)
     return p
 
 
@@ -43,6 +51,13 @@ def main(argv: list[str] | None = None) -> int:
     only = argv[0] if argv and argv[0] in VERBS else ""
     args = build_parser(only).parse_args(argv)
     mod = importlib.import_module(args._module)
+    if args.verb in PINNABLE:
+        from services.common.cliargs import apply_cpus
+
+        why = apply_cpus(args.cpus)
+        if why:
+            print(f"error: {why}", file=sys.stderr)
+            return 2
     try:
         return int(mod.run(args) or 0)
     except KeyboardInterrupt:

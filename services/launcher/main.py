@@ -30,7 +30,15 @@ def add_arguments(p) -> None:
                    help=f"Zenoh endpoint the run listens on, for any subscriber to watch (default {DEFAULT_ENDPOINT})")
     p.add_argument("--logs", metavar="DIR", help="keep every process's output in DIR (default: a temporary folder, removed)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--pin-workers", action="store_true",
+                   help="pin each distance worker to its own CPU (round robin over the CPUs this process may use)")
     p.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up if the programs have not finished after S seconds")
+
+
+def worker_cpus(n: int, available) -> list[int]:
+    """One CPU for each of ``n`` workers, round robin over ``available``: two workers never share a CPU while there are enough."""
+    cpus = sorted(available)
+    return [cpus[i % len(cpus)] for i in range(n)]
 
 
 class Child:
@@ -169,10 +177,11 @@ def _run(cell, args, logdir: Path, out) -> dict:
         group = []
         if args.record:
             group.append(start("recorder", ["record", cellfile, "-o", args.record, "--force", *z], "recorder ready"))
-        for r in cell.robots:
-            n = cell.shards(r.id).count
-            for k in range(n):
-                group.append(start(f"worker-{r.id}-{k}of{n}", ["worker", cellfile, "--robot", r.id, "--shard", f"{k}/{n}", *z], "ready"))
+        shards = [(r.id, k, cell.shards(r.id).count) for r in cell.robots for k in range(cell.shards(r.id).count)]
+        cpus = worker_cpus(len(shards), os.sched_getaffinity(0)) if args.pin_workers else [None] * len(shards)
+        for (rid, k, n), cpu in zip(shards, cpus):
+            pin = [] if cpu is None else ["--cpus", str(cpu)]
+            group.append(start(f"worker-{rid}-{k}of{n}", ["worker", cellfile, "--robot", rid, "--shard", f"{k}/{n}", *pin, *z], "ready"))
         group.append(start("aggregator", ["aggregator", cellfile, *z], "aggregator ready"))
         dec = ["decider", cellfile, "--policy", policy if avoidance else "off", *z]
         if args.law:

@@ -1,0 +1,48 @@
+"""Pinning services to CPUs: the --cpus list, the launcher's spread of workers, and a real pinned worker."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import pytest
+
+from conftest import TWO_ARM
+from services.common.cliargs import apply_cpus, cpu_set
+from services.launcher.main import worker_cpus
+
+
+@pytest.mark.parametrize("text, cpus", [("1", {1}), ("0,2", {0, 2}), ("0-3,6", {0, 1, 2, 3, 6}), (" 2 , 3", {2, 3})])
+def test_cpu_list(text, cpus):
+    assert cpu_set(text) == cpus
+
+
+@pytest.mark.parametrize("text", ["", "x", "1-", "3-1", "-1", "1,,2"])
+def test_bad_cpu_list_is_named(text):
+    with pytest.raises(argparse.ArgumentTypeError, match="CPU"):
+        cpu_set(text)
+
+
+def test_cpus_outside_the_allowed_set_are_refused():
+    have = os.sched_getaffinity(0)
+    why = apply_cpus({max(have) + 1})
+    assert why is not None and "may only use CPUs" in why
+    assert os.sched_getaffinity(0) == have  # nothing changed
+    assert apply_cpus(None) is None
+
+
+def test_workers_are_spread_round_robin():
+    assert worker_cpus(2, {0, 1}) == [0, 1]
+    assert worker_cpus(3, {1, 0}) == [0, 1, 0]
+    assert worker_cpus(2, {5}) == [5, 5]
+
+
+def test_a_pinned_worker_runs_only_on_its_cpu(spawn, router):
+    cpu = min(os.sched_getaffinity(0))
+    w = spawn(["worker", str(TWO_ARM), "--robot", "ur5", "--cpus", str(cpu), "--connect", router], name="worker")
+    w.wait_output("ready", timeout=60)
+    assert os.sched_getaffinity(w.p.pid) == {cpu}
+    bad = spawn(["worker", str(TWO_ARM), "--robot", "ur5", "--cpus", str(max(os.sched_getaffinity(0)) + 1), "--connect", router],
+                name="bad")
+    assert bad.p.wait(timeout=30) == 2
+    assert "may only use CPUs" in bad.output()
