@@ -84,3 +84,25 @@ def test_seven_dof_arm_loads():
     m = RobotModel(load_cell(PANEL).robots[0])
     T = m.fk(np.zeros(7))
     assert "tool" in T and len(m.joint_names) == 7
+
+
+@pytest.mark.parametrize("cellfile, rid", [(TWO_ARM, "ur5"), (TWO_ARM, "ur10"), (PANEL, "xarm7")])
+def test_fk_matches_yourdfpy_scene_graph(cellfile, rid):
+    """Our FK (products of per-joint factors) against yourdfpy's own scene graph at random joints."""
+    import yourdfpy
+
+    from services.common.robot import _filename_handler
+
+    spec = load_cell(cellfile).robot(rid)
+    model = RobotModel(spec)
+    u = yourdfpy.URDF.load(spec.urdf, filename_handler=_filename_handler, load_meshes=False, load_collision_meshes=False)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        q = np.array([rng.uniform(max(j.lower, -3), min(j.upper, 3)) for j in spec.joints])
+        u.update_cfg(dict(zip(spec.joint_names, q)))
+        T, axes = model.frames(q)
+        for ln in model.links:
+            if ln == "tool":
+                continue
+            want = spec.base @ u.get_transform(frame_to=ln, frame_from=u.base_link)
+            assert np.allclose(T[ln], want, atol=1e-12), ln

@@ -340,27 +340,15 @@ def _segment_triangle(p0, p1, tri) -> np.ndarray | None:
 
 
 def _fast_fk(model: RobotModel):
-    """FK as products of precomputed per-joint matrices: child = parent @ (M0 + cos*Mc + sin*Ms).
+    """FK as products of the model's per-joint factors: child = parent @ (M0 + cos*Mc + sin*Ms), without its checks.
 
     Returns a function q -> {link: 4x4} for the model's geometry links, or None when the model
     does not have the expected structure or disagrees with RobotModel.fk (then that is used).
     """
     try:
         steps = []
-        for j in model._chain:
-            O = np.asarray(j.origin, dtype=float)
-            a = np.asarray(j.axis, dtype=float)
-            M0, Mc, Ms = O.copy(), np.zeros((4, 4)), np.zeros((4, 4))
-            if j.kind == "revolute":
-                K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-                aa = np.outer(a, a)
-                M0[:3, :3] = O[:3, :3] @ aa
-                Mc[:3, :3] = O[:3, :3] @ (_EYE3 - aa)
-                Ms[:3, :3] = O[:3, :3] @ K
-            elif j.kind == "prismatic":
-                Mc = None
-                Ms[:3, 3] = O[:3, :3] @ a  # translation along the axis: M0 + v * Ms
-            elif j.kind != "fixed":
+        for j, (M0, Mc, Ms) in zip(model._chain, model._factors):
+            if j.kind not in ("revolute", "prismatic", "fixed"):
                 return None
             steps.append((j.parent, j.child, j.kind, j.index, float(j.multiplier), float(j.offset), M0, Mc, Ms))
         root, base = model.root, np.asarray(model.spec.base, dtype=float)

@@ -82,18 +82,20 @@ class _Joint:
     offset: float = 0.0
 
 
-def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    x, y, z = axis
-    c, s = math.cos(angle), math.sin(angle)
-    C = 1.0 - c
-    return np.array(
-        [
-            [c + x * x * C, x * y * C - z * s, x * z * C + y * s, 0.0],
-            [y * x * C + z * s, c + y * y * C, y * z * C - x * s, 0.0],
-            [z * x * C - y * s, z * y * C + x * s, c + z * z * C, 0.0],
-            [0.0, 0.0, 0.0, 1.0],
-        ]
-    )
+def _joint_factors(j: _Joint) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(M0, Mc, Ms) with origin @ motion(v) = M0 + cos(v) Mc + sin(v) Ms for a revolute joint (Rodrigues),
+    M0 + v Ms for a prismatic one, M0 for a fixed one."""
+    O, a = j.origin, j.axis
+    M0, Mc, Ms = O.copy(), np.zeros((4, 4)), np.zeros((4, 4))
+    if j.kind == "revolute":
+        K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+        aa = np.outer(a, a)
+        M0[:3, :3] = O[:3, :3] @ aa
+        Mc[:3, :3] = O[:3, :3] @ (np.eye(3) - aa)
+        Ms[:3, :3] = O[:3, :3] @ K
+    elif j.kind == "prismatic":
+        Ms[:3, 3] = O[:3, :3] @ a
+    return M0, Mc, Ms
 
 
 def _element_mesh(geom, filename_handler) -> trimesh.Trimesh | None:
@@ -145,6 +147,7 @@ class RobotModel:
         self.links: tuple[str, ...] = spec.all_links
         self._ancestors = self._joint_ancestors()
         self._meshes: dict[str, trimesh.Trimesh] | None = None
+        self._factors = [_joint_factors(j) for j in self._chain]
 
     def _joint_ancestors(self) -> dict[str, list[int]]:
         """For each link, the indices in the chain of the moving joints between the root and it."""
@@ -201,21 +204,18 @@ class RobotModel:
         q = self._check(q)
         T = {self.root: self.spec.base}
         axes = []
-        for j in self._chain:
-            P = T[j.parent] @ j.origin
+        cos, sin = math.cos, math.sin
+        for j, (M0, Mc, Ms) in zip(self._chain, self._factors):
+            P = T[j.parent]
             if j.kind == "fixed":
-                T[j.child] = P
+                T[j.child] = P @ M0
                 axes.append((None, None))
                 continue
-            v = q[j.index] * j.multiplier + j.offset
-            world_axis = P[:3, :3] @ j.axis
-            axes.append((world_axis, P[:3, 3].copy()))
-            if j.kind == "revolute":
-                T[j.child] = P @ _axis_rotation(j.axis, v)
-            else:
-                M = np.eye(4)
-                M[:3, 3] = j.axis * v
-                T[j.child] = P @ M
+            v = float(q[j.index]) * j.multiplier + j.offset
+            C = P @ (M0 + cos(v) * Mc + sin(v) * Ms) if j.kind == "revolute" else P @ (M0 + v * Ms)
+            T[j.child] = C
+            # the joint's rotation (or slide) leaves its axis and its origin where the joint frame has them
+            axes.append((C[:3, :3] @ j.axis, C[:3, 3]))
         if self.spec.tool:
             T[TOOL_LINK] = T[self.spec.tool.link] @ self.spec.tool.pose
         return T, axes
