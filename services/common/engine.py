@@ -60,6 +60,7 @@ def obstacle_mesh(o: ObstacleSpec) -> trimesh.Trimesh:
     return m
 
 
+MOTION_REFRESH = 0.02  # m: a body moved further than this since the last query also gets fresh sphere bounds
 PLAN_AGE = 8  # a pair is split from memory this many queries in a row before its hulls are asked again
 TREE_DEPTH = 3  # levels of parts below a whole mesh
 LEAF_FACES = 64  # parts are split until they have at most this many triangles
@@ -520,13 +521,25 @@ class Scene:
         own, others = self.own(rid, links), self.others(rid)
         if not others:
             raise ValueError(f"robot {rid}: nothing else in the cell to measure against")
-        lb0 = self._bounds0(own, others).tolist()
         stats = {"pairs": len(own) * len(others), "hull": 0, "certified": 0, "split": 0, "exact": 0, "cached": 0}
         mem = self._memory.get(ckey)
-        memory, move = (({}, {}), None) if mem is None else (mem[2], self._motion(mem[0], mem[1]))
+        okey = tuple(b.slot for b in others)
+        if mem is not None and mem[3] == okey:
+            move = self._motion(mem[0], mem[1])
+            mv = np.asarray(move)
+            da, db = mv[[a.slot for a in own]], mv[list(okey)]
+            init = mem[2] - da[:, None] - db[None, :]
+            if max(da.max(), db.max()) > MOTION_REFRESH:
+                np.maximum(init, self._bounds0(own, others), out=init)
+            memory = mem[4]
+        else:
+            move, memory = None, ({}, {})
+            init = self._bounds0(own, others)
+        rows = init.tolist()
         learned: tuple = ({}, {})
-        per_link = {a.link: self._link_min(a, others, lb0[i], stats, memory, move, learned) for i, a in enumerate(own)}
-        self._memory[ckey] = (self._Rs.copy(), self._ts.copy(), learned)
+        per_link = {a.link: self._link_min(a, others, rows[i], stats, memory, move, learned) for i, a in enumerate(own)}
+        # rows now hold every whole pair's best proven bound of this query
+        self._memory[ckey] = (self._Rs.copy(), self._ts.copy(), np.array(rows), okey, learned)
         best = min(per_link, key=lambda ln: per_link[ln].distance)
         r = per_link[best]
         return QueryResult(r.distance, best, r.other, r.point, r.other_point, per_link, stats)
@@ -584,7 +597,7 @@ class Scene:
         m = d2.reshape(SPHERES, no, SPHERES * nt).min(axis=0).reshape(no, SPHERES, nt).min(axis=1)
         return np.maximum(m, 0.0, out=m)
 
-    def _link_min(self, link: Body, others: list[Body], lb0: list, stats: dict, memory: tuple, move, learned: tuple) -> PairResult:
+    def _link_min(self, link: Body, others: list[Body], row: list, stats: dict, memory: tuple, move, learned: tuple) -> PairResult:
         # Best-first over bounds that only grow: 0 sphere, 1 hull support gap, then either a
         # certified hull value, a split into parts, or (leaves) the exact BVH distance. A pair
         # is refined only while its bound is the smallest left, so the work stops once the
@@ -595,9 +608,7 @@ class Scene:
         # (for at most PLAN_AGE queries in a row). ``learned`` collects this query's.
         carried, plans = memory
         bounds, splits = learned
-        heap = []
         push, pop = heapq.heappush, heapq.heappop
-        tick = 0
 
         def add(x: Body, y: Body, bound: float) -> None:
             nonlocal tick
@@ -620,8 +631,9 @@ class Scene:
                     add(x, y, bound)
             heapq.heapify(heap)
 
-        for j, x in enumerate(lb0):
-            add(link, others[j], x)
+        # whole pairs: their bounds (carried over or spheres) come in ``row``, which collects this query's
+        heap = [(x, 0, j, link, others[j], None) for j, x in enumerate(row)]
+        tick = whole = len(heap)
         heapq.heapify(heap)
         best = math.inf
         found = None
@@ -637,7 +649,10 @@ class Scene:
                 lb, hull = self._hull_bound(a, b, stats)
                 if lb < bound:
                     lb = bound
-                bounds[(a.slot, b.slot)] = lb
+                if _ < whole:
+                    row[_] = lb  # a whole pair: its tick is its column
+                else:
+                    bounds[(a.slot, b.slot)] = lb
                 if lb < best:
                     push(heap, (lb, 1, tick, a, b, hull))
                     tick += 1
