@@ -2,10 +2,12 @@
 
 Prints, per robot, the median and p99 time of one whole query (all its links against
 everything else, after FK of every robot) for the engine and for the exhaustive loop, and
-the worst difference between the two answers (must be <= 1e-9 m). Each robot gets its own
-Scene, as each robot's worker process has: a scene shared between robots would let the
-second query of an instant skip FK (unchanged joints keep their poses), which no worker sees.
-usage: python bench/bench_engine.py [CELL] [--samples N] [--exhaustive-every K]
+the worst difference between the two answers (must be <= 1e-9 m). The instants are
+consecutive cycles at the cell's rate (or --rate), as a worker sees them: the engine carries
+what it learned in one cycle into the next. Each robot gets its own Scene, as each robot's
+worker process has: a scene shared between robots would let the second query of an instant
+skip FK (unchanged joints keep their poses), which no worker sees.
+usage: python bench/bench_engine.py [CELL] [--rate HZ] [--exhaustive-every K]
 """
 
 from __future__ import annotations
@@ -27,18 +29,21 @@ from services.common.program import motion_pose, trajectory  # noqa: E402
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("cell", nargs="?", default=str(Path(__file__).resolve().parent.parent / "cells" / "two_arm.yaml"))
-    ap.add_argument("--samples", type=int, default=500, help="instants along the program timeline")
-    ap.add_argument("--exhaustive-every", type=int, default=5, help="run the exhaustive loop on every K-th instant")
+    ap.add_argument("--rate", type=float, help="cycles per second along the program timeline (default: the cell's rate)")
+    ap.add_argument("--exhaustive-every", type=int, default=10, help="run the exhaustive loop on every K-th cycle")
     a = ap.parse_args()
     cell = load_cell(a.cell)
     scenes = {r.id: Scene(cell) for r in cell.robots}
     trajs = {r.id: trajectory(r) for r in cell.robots}
     span = max(t.duration for t in trajs.values())
-    taus = np.linspace(0.0, span, a.samples)
+    rate = a.rate or cell.rate_hz
+    taus = np.arange(0.0, span, 1.0 / rate)
+    a.samples = len(taus)
     fast = {r.id: [] for r in cell.robots}
     slow = {r.id: [] for r in cell.robots}
     worst = 0.0
     stats = {r.id: {"hull": 0, "certified": 0, "exact": 0, "pairs": 0} for r in cell.robots}
+    kept = {}  # (robot, cycle) -> per-link minima, for the comparison after the timed pass
     for k, tau in enumerate(taus):
         for r in cell.robots:
             scene = scenes[r.id]
@@ -54,14 +59,22 @@ def main() -> int:
             for key in stats[r.id]:
                 stats[r.id][key] += res.stats.get(key, 0)
             if k % a.exhaustive_every == 0:
-                t0 = time.perf_counter()
-                for rr in cell.robots:
-                    scene.set_robot(rr.id, trajs[rr.id].position(tau))
-                ref = scene.exhaustive(r.id)
-                slow[r.id].append(time.perf_counter() - t0)
-                for ln, pr in ref.links.items():
-                    worst = max(worst, abs(pr.distance - res.links[ln].distance))
-    print(f"cell {cell.name}: {a.samples} instants over {span:.2f} s of program")
+                kept[(r.id, k)] = {ln: pr.distance for ln, pr in res.links.items()}
+    # the exhaustive loop afterwards, on its own scene, so that it does not disturb the timed cycles
+    ref_scene = Scene(cell)
+    for (rid, k), got in kept.items():
+        tau = taus[k]
+        for o in cell.obstacles:
+            if o.motion:
+                ref_scene.set_obstacle(o.id, motion_pose(o.motion, tau))
+        t0 = time.perf_counter()
+        for rr in cell.robots:
+            ref_scene.set_robot(rr.id, trajs[rr.id].position(tau))
+        ref = ref_scene.exhaustive(rid)
+        slow[rid].append(time.perf_counter() - t0)
+        for ln, pr in ref.links.items():
+            worst = max(worst, abs(pr.distance - got[ln]))
+    print(f"cell {cell.name}: {a.samples} consecutive cycles at {rate:g} Hz over {span:.2f} s of program")
     for r in cell.robots:
         f = np.array(fast[r.id]) * 1e3
         s = np.array(slow[r.id]) * 1e3

@@ -114,3 +114,16 @@ def test_check_of_a_file_that_is_not_a_trace(tmp_path):
     p.write_bytes(b"not an mcap file at all")
     out = check(p)
     assert out.returncode == 2 and "error" in out.stderr
+
+
+def test_trace_latency_bench_reads_every_hop_of_a_real_run(trace):
+    """`python bench/trace_latency.py TRACE` (the README's per-hop numbers) on the recorded run."""
+    out = subprocess.run([sys.executable, "bench/trace_latency.py", str(trace)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.splitlines()
+    for robot in ("ur5", "ur10"):
+        for a, b in (("joints", "distance"), ("distance", "closest"), ("closest", "override"), ("joints", "override")):
+            row = [ln for ln in lines if ln.split()[:4] == [robot, a, "->", b]]
+            assert row, (robot, a, b, out.stdout)
+            median = float(row[0].split("median")[1].split("ms")[0])
+            assert 0.0 < median < 1000.0
