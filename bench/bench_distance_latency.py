@@ -5,7 +5,10 @@ process publishes the joints of every robot each cycle (along the programs, at f
 and times each robot's Closest for that cycle. "Published" is the Zenoh timestamp the
 publishing session puts on a sample (the services run with timestamping enabled through a
 Zenoh config file, as any deployment can); "received" is when this process got the sample,
-one hop later. Prints median and p99 of both, and where the time goes.
+one hop later; a cycle's joints count as published just before the first robot's are put.
+Prints median and p99 of both, and where the time goes. This process decodes only the few
+fields it needs, and does not listen to its own joints, to take as little CPU from the
+services as it can (every sample received costs a process about 0.1 ms of CPU here).
 --pin puts each worker on its own CPU (as `cellguard run --pin-workers` does).
 usage: python bench/bench_distance_latency.py [CELL] [--seconds S] [--rate HZ] [--pin]
 """
@@ -21,17 +24,32 @@ import tempfile
 import time
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from protocol import keys  # noqa: E402
-from protocol.messages import Closest, DistanceReport, JointState, decode, encode  # noqa: E402
+from protocol.messages import JointState, encode  # noqa: E402
 from services.common.cell import load_cell  # noqa: E402
 from services.common.program import trajectory  # noqa: E402
 from services.common.zenoh_io import make_config  # noqa: E402
 from services.launcher.main import free_port, worker_cpus  # noqa: E402
+
+
+class _ClosestHead(msgspec.Struct):
+    """The fields of a Closest this process needs (msgspec skips the rest of the message)."""
+
+    robot: str
+    cycle: int
+    complete: bool
+
+
+class _ReportHead(msgspec.Struct):
+    robot: str
+    cycle: int
+    compute_ns: int
 
 
 def start(args, ready):
@@ -73,9 +91,12 @@ def main() -> int:
         def published(s) -> int:
             return s.timestamp.get_time_as_ntp64().as_nanos()
 
+        head_closest = msgspec.json.Decoder(_ClosestHead)
+        head_report = msgspec.json.Decoder(_ReportHead)
+
         def on_closest(s):
             t = time.time_ns()
-            c = decode(s.payload.to_bytes(), Closest)
+            c = head_closest.decode(s.payload.to_bytes())
             got[c.robot][c.cycle] = t
             pub_at[c.robot][c.cycle] = published(s)
             complete[c.robot] += c.complete
@@ -83,19 +104,11 @@ def main() -> int:
         reports: dict[tuple[str, int], tuple[int, int]] = {}
 
         def on_report(s):
-            rep = decode(s.payload.to_bytes(), DistanceReport)
+            rep = head_report.decode(s.payload.to_bytes())
             reports[(rep.robot, rep.cycle)] = (published(s), rep.compute_ns)
-
-        first = cell.robots[0].id
-
-        def on_joints(s):
-            js = decode(s.payload.to_bytes(), JointState)
-            if js.robot == first:
-                sent[js.cycle] = published(s)
 
         sub = z.declare_subscriber(keys.all_closest(cell.name), on_closest)
         sub2 = z.declare_subscriber(keys.all_distances(cell.name), on_report)
-        sub3 = z.declare_subscriber(keys.all_joints(cell.name), on_joints)
         pubs = {r.id: z.declare_publisher(keys.joints(cell.name, r.id)) for r in cell.robots}
         time.sleep(1.0)
         trajs = {r.id: trajectory(r) for r in cell.robots}
@@ -106,6 +119,7 @@ def main() -> int:
         for cycle in range(n):
             tau = (cycle * period) % span
             stamp = time.time_ns()
+            sent[cycle] = stamp
             for r in cell.robots:
                 q = trajs[r.id].position(tau)
                 qd = trajs[r.id].velocity(tau)
@@ -116,7 +130,7 @@ def main() -> int:
             while (d := next_t - time.perf_counter()) > 0:
                 time.sleep(min(d, 0.001))
         time.sleep(0.5)
-        for x in (sub, sub2, sub3):
+        for x in (sub, sub2):
             x.undeclare()
         z.close()
     finally:

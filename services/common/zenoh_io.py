@@ -120,10 +120,9 @@ class Inbox:
             cb = lambda s, tag=tag: put((tag, s, now()))  # noqa: E731
         else:
             cb = lambda s, tag=tag: put((tag, s))  # noqa: E731
-        import zenoh
-
-        # Run on Zenoh's own thread (not a Python thread per subscriber): one thread switch less per sample.
-        self._subs.append(self.session.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False)))
+        # (Zenoh runs a Python callback on a thread of its own; calling it on Zenoh's network thread
+        # instead measured 20 us more CPU per sample here, for no lower latency.)
+        self._subs.append(self.session.declare_subscriber(key, cb))
 
     def get(self, timeout: float):
         """(tag, sample) or None after ``timeout`` seconds."""
