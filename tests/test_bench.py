@@ -36,7 +36,7 @@ def test_engine_bench_on_the_panel_cell():
 
 
 def test_distance_latency_bench_answers_every_robot():
-    out = bench("bench/bench_distance_latency.py", "--seconds", "3", "--rate", "50")
+    out = bench("bench/bench_distance_latency.py", "--seconds", "3", "--rate", "50", "--pin")
     rows = {m.group(1): int(m.group(2)) for m in re.finditer(r"^\s+(ur5|ur10)\s+median .* \((\d+) of \d+ cycles answered", out, re.M)}
     assert set(rows) == {"ur5", "ur10"} and min(rows.values()) > 0, out
     assert re.search(rf"both\s+median {NUM}\s+p99 {NUM}", out), out
