@@ -44,16 +44,24 @@ def main() -> int:
     worst = 0.0
     stats = {r.id: {"hull": 0, "certified": 0, "exact": 0, "pairs": 0} for r in cell.robots}
     kept = {}  # (robot, cycle) -> per-link minima, for the comparison after the timed pass
+
+    def place(scene: Scene, tau: float) -> None:
+        """Scripted obstacles at tau (not timed: a worker takes their poses apart from the joints)."""
+        for o in cell.obstacles:
+            if o.motion:
+                scene.set_obstacle(o.id, motion_pose(o.motion, tau))
+
+    def pose_robots(scene: Scene, tau: float) -> None:
+        """The timed start of a query: FK of every robot (a worker gets all joints each cycle)."""
+        for rr in cell.robots:
+            scene.set_robot(rr.id, trajs[rr.id].position(tau))
+
     for k, tau in enumerate(taus):
         for r in cell.robots:
             scene = scenes[r.id]
-            for o in cell.obstacles:
-                if o.motion:
-                    scene.set_obstacle(o.id, motion_pose(o.motion, tau))
-            # the whole query: FK of every robot (a worker gets all joints each cycle), then the robot's links
+            place(scene, tau)
             t0 = time.perf_counter()
-            for rr in cell.robots:
-                scene.set_robot(rr.id, trajs[rr.id].position(tau))
+            pose_robots(scene, tau)
             res = scene.query(r.id)
             fast[r.id].append(time.perf_counter() - t0)
             for key in stats[r.id]:
@@ -63,13 +71,9 @@ def main() -> int:
     # the exhaustive loop afterwards, on its own scene, so that it does not disturb the timed cycles
     ref_scene = Scene(cell)
     for (rid, k), got in kept.items():
-        tau = taus[k]
-        for o in cell.obstacles:
-            if o.motion:
-                ref_scene.set_obstacle(o.id, motion_pose(o.motion, tau))
+        place(ref_scene, taus[k])
         t0 = time.perf_counter()
-        for rr in cell.robots:
-            ref_scene.set_robot(rr.id, trajs[rr.id].position(tau))
+        pose_robots(ref_scene, taus[k])
         ref = ref_scene.exhaustive(rid)
         slow[rid].append(time.perf_counter() - t0)
         for ln, pr in ref.links.items():
