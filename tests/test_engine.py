@@ -234,3 +234,17 @@ def test_consecutive_cycles_with_a_moving_obstacle_equal_exhaustive(panel):
             assert_witnesses(panel, r.id, got)
         else:
             panel.query(r.id)
+
+
+def test_triangles_meet_at_a_point_of_both():
+    from services.common.engine import _triangles_meet
+
+    t1 = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # in z = 0
+    t2 = np.array([[0.2, 0.2, -0.5], [0.2, 0.2, 0.5], [0.9, 0.9, 0.5]])  # pierces it
+    p = _triangles_meet(t1, t2)
+    assert p is not None and abs(p[2]) < 1e-12 and p[0] >= 0 and p[1] >= 0 and p[0] + p[1] <= 1
+    # on t2's plane too: the normal of t2 is orthogonal to p - t2[0]
+    n = np.cross(t2[1] - t2[0], t2[2] - t2[0])
+    assert abs(n @ (p - t2[0])) < 1e-12
+    assert _triangles_meet(t1, t1 + [0.0, 0.0, 0.1]) is None  # parallel, apart
+    assert _triangles_meet(t1, t2 + [5.0, 0.0, 0.0]) is None  # far apart

@@ -310,34 +310,48 @@ def _contact_point(a: Body, b: Body, res) -> tuple[np.ndarray, np.ndarray]:
 
 def _triangles_meet(t1: np.ndarray, t2: np.ndarray) -> np.ndarray | None:
     """A point common to two intersecting triangles (3x3 vertex rows), or None if none is found."""
-    for u, v in ((t1, t2), (t2, t1)):
+    u1, u2 = t1.tolist(), t2.tolist()  # plain floats: these 3-vectors are far too small for numpy to pay
+    for u, v in ((u1, u2), (u2, u1)):
         for i in range(3):
             hit = _segment_triangle(u[i], u[(i + 1) % 3], v)
             if hit is not None:
-                return hit
+                return np.array(hit)
     return None
 
 
-def _segment_triangle(p0, p1, tri) -> np.ndarray | None:
-    e1, e2 = tri[1] - tri[0], tri[2] - tri[0]
-    d = p1 - p0
-    h = np.cross(d, e2)
-    det = float(e1 @ h)
+def _sub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _segment_triangle(p0, p1, tri):
+    """Where the segment p0-p1 meets the triangle (Moller-Trumbore, closed edges), or None."""
+    e1, e2 = _sub(tri[1], tri[0]), _sub(tri[2], tri[0])
+    d = _sub(p1, p0)
+    h = _cross(d, e2)
+    det = _dot(e1, h)
     if abs(det) < 1e-18:
         return None
     f = 1.0 / det
-    s = p0 - tri[0]
-    u = f * float(s @ h)
+    sv = _sub(p0, tri[0])
+    u = f * _dot(sv, h)
     if u < -1e-12 or u > 1 + 1e-12:
         return None
-    qv = np.cross(s, e1)
-    v = f * float(d @ qv)
+    qv = _cross(sv, e1)
+    v = f * _dot(d, qv)
     if v < -1e-12 or u + v > 1 + 1e-12:
         return None
-    t = f * float(e2 @ qv)
+    t = f * _dot(e2, qv)
     if t < -1e-12 or t > 1 + 1e-12:
         return None
-    return p0 + t * d
+    return (p0[0] + t * d[0], p0[1] + t * d[1], p0[2] + t * d[2])
 
 
 def _fast_fk(model: RobotModel):
