@@ -42,7 +42,11 @@ def run(args) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     stop.wait()
+    from services.common.zenoh_io import shutdown_watchdog
+
+    watchdog = shutdown_watchdog("router")
     if queryable is not None:
         queryable.undeclare()
     session.close()
+    watchdog.cancel()
     return 0

@@ -46,3 +46,22 @@ def test_a_pinned_worker_runs_only_on_its_cpu(spawn, router):
                 name="bad")
     assert bad.p.wait(timeout=30) == 2
     assert "may only use CPUs" in bad.output()
+
+
+def test_shutdown_watchdog_ends_a_stuck_teardown_and_a_finished_one_is_left_alone():
+    """A teardown that hangs (as Zenoh's can while peers vanish) ends the process with status 0 and a line saying so;
+    a teardown that finishes cancels the watchdog."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    stuck = ("from services.common.zenoh_io import shutdown_watchdog\nimport time\n"
+             "shutdown_watchdog('svc', 0.5)\ntime.sleep(30)\nprint('not reached')\n")
+    out = subprocess.run([sys.executable, "-c", stuck], cwd=ROOT, capture_output=True, text=True, timeout=20)
+    assert out.returncode == 0 and "not reached" not in out.stdout
+    assert "svc: Zenoh teardown still running after 0.5 s" in out.stderr
+    done = ("from services.common.zenoh_io import shutdown_watchdog\nimport time\n"
+            "w = shutdown_watchdog('svc', 0.5)\nw.cancel()\ntime.sleep(1.0)\nprint('finished')\n")
+    out = subprocess.run([sys.executable, "-c", done], cwd=ROOT, capture_output=True, text=True, timeout=20)
+    assert out.returncode == 0 and "finished" in out.stdout and "teardown" not in out.stderr

@@ -96,9 +96,13 @@ def run(args) -> int:
                 published += 1
                 incomplete += 1
     finally:
+        from services.common.zenoh_io import shutdown_watchdog
+
+        watchdog = shutdown_watchdog("aggregator")
         inbox.close()
         out.close()
         token.undeclare()
         session.close()
+        watchdog.cancel()
     print(f"aggregator: {published} closest published ({incomplete} incomplete), {agg.rejected} inputs refused", flush=True)
     return 0

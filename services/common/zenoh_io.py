@@ -158,3 +158,26 @@ def stop_flag():
 
 def liveliness_token(session, key: str):
     return session.liveliness().declare_token(key)
+
+
+SHUTDOWN_S = 8.0  # below the launcher's stop timeout (10 s)
+
+
+def shutdown_watchdog(name: str, seconds: float = SHUTDOWN_S):
+    """Bound the Zenoh teardown that follows: still running after ``seconds``, the process says so and exits 0.
+
+    Undeclaring and closing can block while Zenoh keeps retrying peers that go away at the same
+    moment (every service of a cell stopped together); the service's own work is done by then.
+    Returns the timer: cancel it once the teardown is done.
+    """
+    import threading
+
+    def fire():
+        warn(f"{name}: Zenoh teardown still running after {seconds:g} s; exiting without waiting for it")
+        sys.stdout.flush()
+        os._exit(0)
+
+    t = threading.Timer(seconds, fire)
+    t.daemon = True
+    t.start()
+    return t

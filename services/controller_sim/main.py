@@ -119,6 +119,9 @@ def run(args: argparse.Namespace) -> int:
                 key.data.on_event(key, mask)
             server.expire(time.monotonic())
     finally:
+        from services.common.zenoh_io import shutdown_watchdog
+
+        watchdog = shutdown_watchdog("sim")
         server.close()
         try:
             token.undeclare()
@@ -126,4 +129,5 @@ def run(args: argparse.Namespace) -> int:
             pass
         out.close()
         session.close()
+        watchdog.cancel()
     return 0

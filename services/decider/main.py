@@ -145,6 +145,9 @@ def run(args: argparse.Namespace) -> int:
                 item = inbox.get_nowait() if n < BATCH else None
             publish(core.tick(clock()))
     finally:
+        from services.common.zenoh_io import shutdown_watchdog
+
+        watchdog = shutdown_watchdog("decider")
         if rejected:
             _err("decider: rejected " + ", ".join(f"{n} {kind}" for kind, n in sorted(rejected.items())))
         inbox.close()
@@ -155,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
                 pass
         out.close()
         session.close()
+        watchdog.cancel()
     return 0
 
 
@@ -192,8 +196,12 @@ def _run_off(args, cell) -> int:
                                                        d_max=p.d_max, approaching=False, reason="clear"))
                 item = inbox.get_nowait()
     finally:
+        from services.common.zenoh_io import shutdown_watchdog
+
+        watchdog = shutdown_watchdog("decider")
         inbox.close()
         token.undeclare()
         out.close()
         session.close()
+        watchdog.cancel()
     return 0

@@ -342,6 +342,9 @@ def run(args: argparse.Namespace) -> int:
                 elif core.overdue(now):
                     drop(f"no reply within {args.reply_timeout:g} s", now)
     finally:
+        from services.common.zenoh_io import shutdown_watchdog
+
+        watchdog = shutdown_watchdog("gateway")
         link.close()
         _log(f"gateway stopped: {core.summary()}")
         try:
@@ -351,4 +354,5 @@ def run(args: argparse.Namespace) -> int:
             pass
         out.close()
         session.close()
+        watchdog.cancel()
     return 0

@@ -138,10 +138,14 @@ def run(args: argparse.Namespace) -> int:
     except BrokenPipeError:  # `cellguard monitor | head`
         pass
     finally:
+        from services.common.zenoh_io import shutdown_watchdog
+
+        watchdog = shutdown_watchdog("monitor")
         for entity in (live, sub):
             try:
                 entity.undeclare()
             except Exception:
                 pass
         session.close()
+        watchdog.cancel()
     return 0

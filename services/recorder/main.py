@@ -161,11 +161,15 @@ def run(args: argparse.Namespace) -> int:
             f.close()
         except OSError:
             pass
-        session.close()
     secs = (now - started) / 1e9
     if failure is not None:
         print(f"error: writing {out_path} failed after {secs:.1f} s ({failure.strerror or failure}); "
               f"it reads back up to the last flush with services.recorder.core.read_messages", file=sys.stderr, flush=True)
-        return 1
-    print(f"recorder: {tw.summary_line()} in {secs:.1f} s -> {out_path}", flush=True)
-    return 0
+    else:
+        print(f"recorder: {tw.summary_line()} in {secs:.1f} s -> {out_path}", flush=True)
+    from services.common.zenoh_io import shutdown_watchdog
+
+    watchdog = shutdown_watchdog("recorder")  # the file is complete: only the Zenoh teardown is left
+    session.close()
+    watchdog.cancel()
+    return 1 if failure is not None else 0

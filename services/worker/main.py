@@ -96,10 +96,14 @@ def run(args) -> int:
             else:
                 wait = 0.2
     finally:
+        from services.common.zenoh_io import shutdown_watchdog
+
+        watchdog = shutdown_watchdog("worker")
         inbox.close()
         out.close()
         token.undeclare()
         session.close()
+        watchdog.cancel()
     timing = ""
     if held:
         import numpy as np
