@@ -46,8 +46,11 @@ def test_the_trace_is_self_contained(trace, tmp_path):
     assert sorted(p.name for p in (tmp_path / "cache").rglob("*.stl")) == ["gripper.stl", "welding_torch.stl"]
 
 
+DROP = object()
+
+
 def rewrite(src, dst, change):
-    """Copy a trace record by record, letting ``change(topic, data)`` return replacement bytes (or None)."""
+    """Copy a trace record by record, letting ``change(topic, data)`` return replacement bytes, DROP, or None (keep)."""
     info = read_info(src)
     with open(dst, "wb") as f:
         w = Writer(f)
@@ -65,7 +68,10 @@ def rewrite(src, dst, change):
                 sid = schema_ids[schema.id]
             if ch.id not in channel_ids:
                 channel_ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sid, ch.metadata)
-            data = change(ch.topic, m.data) or m.data
+            data = change(ch.topic, m.data)
+            if data is DROP:
+                continue
+            data = data or m.data
             w.add_message(channel_ids[ch.id], m.log_time, data, m.publish_time, m.sequence)
         w.finish()
 
@@ -127,3 +133,43 @@ def test_trace_latency_bench_reads_every_hop_of_a_real_run(trace):
             assert row, (robot, a, b, out.stdout)
             median = float(row[0].split("median")[1].split("ms")[0])
             assert 0.0 < median < 1000.0
+
+
+def test_a_cycle_whose_joints_were_not_recorded_leaves_the_next_cycles_checkable(trace, tmp_path):
+    """Without one cycle's joints that cycle's Closest cannot be recomputed; the next one's acceleration is still
+    checked, against the recorded Closest before it."""
+    dropped = {}
+
+    def drop(topic, data):
+        if dropped or not topic.endswith("/ur10/joints"):
+            return None
+        d = json.loads(data)
+        if d["cycle"] < 150:
+            return None
+        dropped["cycle"] = d["cycle"]
+        return DROP
+
+    gap = tmp_path / "gap.mcap"
+    rewrite(trace, gap, drop)
+    assert dropped
+    out = check(gap)
+    assert out.returncode == 0, out.stderr
+    assert "recomputed and equal" in out.stdout
+
+    target = {}
+
+    def accel(topic, data):
+        if target or not topic.endswith("/ur10/closest"):
+            return None
+        d = json.loads(data)
+        if d["cycle"] <= dropped["cycle"] + 1 or not d["complete"]:
+            return None
+        target.update(cycle=d["cycle"])
+        d["link_accel"] += 0.5
+        return json.dumps(d, separators=(",", ":")).encode()
+
+    bad = tmp_path / "gap-accel.mcap"
+    rewrite(gap, bad, accel)
+    out = check(bad)
+    assert out.returncode == 1 and f"at cycle {target['cycle']}" in out.stderr and "link_accel" in out.stderr, out.stderr
+

@@ -12,6 +12,8 @@ from __future__ import annotations
 from collections import defaultdict
 from dataclasses import dataclass, field
 
+import msgspec
+
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import TYPE_OF_KIND, Closest, DistanceReport, Override, encode, decode
@@ -136,13 +138,24 @@ def _check_aggregator(cell, msgs, res: CheckResult) -> None:
         if k.kind == "distance":
             reports[(m.robot, m.cycle)].append((t, m))
     robots = [r.id for r in cell.robots]
+    before: dict[str, Closest] = {}  # per robot the last complete Closest recorded, checked or not
     for t, k, topic, m in msgs:
         if k.kind == "obstacle_pose":
             agg.on_obstacle(m)
             continue
         if k.kind != "closest":
             continue
+        # Acceleration and jerk are differences to the robot's previous complete Closest: start each cycle
+        # from the recorded one, so a cycle the trace cannot reproduce (its joints were not recorded) does
+        # not change what the next one is compared with.
+        prev = before.get(m.robot)
         if m.complete:
+            before[m.robot] = m
+            if prev is None:
+                m = msgspec.structs.replace(m, link_accel=0.0, link_jerk=0.0)  # the first: nothing to difference with
+                res.skipped["first closest of a robot (acceleration and jerk need the one before)"] += 1
+            else:
+                _seed(agg, prev)
             needed = [joints.get((r, m.cycle)) for r in robots]
             reps = [rep for _, rep in reports.get((m.robot, m.cycle), [])]
             if needed[robots.index(m.robot)] is None or not reps:
@@ -168,6 +181,18 @@ def _check_aggregator(cell, msgs, res: CheckResult) -> None:
             raise Mismatch(topic, m.cycle, "recorded a Closest, the aggregator step published none from the same inputs")
         _same_closest(topic, m, mine[-1])
         res.closest += 1
+
+
+def _seed(agg, prev: Closest) -> None:
+    """The aggregator's memory of a robot as it was right after publishing ``prev``."""
+    import numpy as np
+
+    r = agg.robots[prev.robot]
+    r.last_stamp_ns, r.last_speed, r.last_accel = prev.stamp_ns, prev.link_speed, prev.link_accel
+    gap = np.array(prev.other_point) - np.array(prev.point)  # as the aggregator computes it
+    norm = float(np.linalg.norm(gap))
+    if norm > 1e-9:
+        r.last_normal = tuple(float(x) for x in gap / norm)
 
 
 def _same_closest(topic: str, want: Closest, got: Closest) -> None:
