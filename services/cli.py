@@ -64,5 +64,29 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The program: ``main``, then out without Python's own shutdown.
+
+    A service has closed everything of its own (files, sockets, its Zenoh session) when ``main``
+    returns; what is left is Python joining threads the Zenoh binding started for callbacks, which
+    can wait for good on a channel Zenoh has not dropped yet. Leaving with os._exit after flushing
+    the output cannot hang there.
+    """
+    import os
+
+    try:
+        rc = main()
+    except SystemExit as exc:
+        rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        if not isinstance(exc.code, int) and exc.code is not None:
+            print(exc.code, file=sys.stderr)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
