@@ -539,8 +539,8 @@ class Scene:
         mem = self._memory.get(ckey)
         okey = tuple(b.slot for b in others)
         if mem is not None and mem[3] == okey:
-            move = self._motion(mem[0], mem[1])
-            mv = np.asarray(move)
+            mv = self._motion(mem[0], mem[1])
+            move = mv.tolist()  # per slot, for the pair-by-pair lookups
             da, db = mv[[a.slot for a in own]], mv[list(okey)]
             init = mem[2] - da[:, None] - db[None, :]
             if max(da.max(), db.max()) > MOTION_REFRESH:
@@ -563,7 +563,7 @@ class Scene:
         self._memory.clear()
         self._answers.clear()
 
-    def _motion(self, R0: np.ndarray, t0: np.ndarray) -> list[float]:
+    def _motion(self, R0: np.ndarray, t0: np.ndarray) -> np.ndarray:
         """By slot: how far any point of a body or part can have moved since the whole bodies had poses (R0, t0).
 
         A point x of a part within its local sphere (c, r) moves by |dR x + dt| <= |dR|_2 r + |dR c + dt|.
@@ -578,7 +578,7 @@ class Scene:
         v = np.einsum("kij,kj->ki", dR[src], self._part_c)
         v += dt[src]
         d = s[src] * self._part_r + np.sqrt(np.einsum("ki,ki->k", v, v))
-        return (d * (1.0 + 1e-9) + 1e-12).tolist()
+        return d * (1.0 + 1e-9) + 1e-12
 
     def _bounds0(self, own: list[Body], others: list[Body]) -> np.ndarray:
         """Lower bound for every (own, other) pair of whole bodies, the closest pair of their covering spheres,
@@ -634,7 +634,7 @@ class Scene:
                     if c > bound:
                         bound = c
             bounds[key] = bound
-            heap.append((bound, 0, tick, x, y, None))
+            push(heap, (bound, 0, tick, x, y, None))
             tick += 1
 
         def split(a: Body, b: Body, bound: float, sa: bool, sb: bool, age: int) -> None:
@@ -643,7 +643,6 @@ class Scene:
             for x in a.children if sa else (a,):
                 for y in b.children if sb else (b,):
                     add(x, y, bound)
-            heapq.heapify(heap)
 
         # whole pairs: their bounds (carried over or spheres) come in ``row``, which collects this query's
         heap = [(x, 0, j, link, others[j], None) for j, x in enumerate(row)]
