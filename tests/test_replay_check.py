@@ -99,10 +99,15 @@ def test_a_tampered_override_fails_naming_key_and_cycle(trace, tmp_path):
 
 
 def test_a_tampered_distance_fails(trace, tmp_path):
-    target = {}
+    # Not the first report: its inputs may have been published before the recorder joined, and a report
+    # the trace cannot reproduce is counted as not checkable rather than compared.
+    target, seen = {}, [0]
 
     def shift(topic, data):
         if target or "/distance/" not in topic:
+            return None
+        seen[0] += 1
+        if seen[0] < 200:
             return None
         d = json.loads(data)
         target.update(topic=topic, cycle=d["cycle"])
@@ -111,6 +116,7 @@ def test_a_tampered_distance_fails(trace, tmp_path):
 
     bad = tmp_path / "tampered-distance.mcap"
     rewrite(trace, bad, shift)
+    assert target, "the trace has 200 distance reports"
     out = check(bad)
     assert out.returncode == 1 and f"{target['topic']} at cycle {target['cycle']}" in out.stderr, out.stderr
 
