@@ -6,11 +6,14 @@ and times each robot's Closest for that cycle. "Published" is the Zenoh timestam
 publishing session puts on a sample (the services run with timestamping enabled through a
 Zenoh config file, as any deployment can); "received" is when this process got the sample,
 one hop later; a cycle's joints count as published just before the first robot's are put.
-Prints median and p99 of both, and where the time goes. This process decodes only the few
-fields it needs, and does not listen to its own joints, to take as little CPU from the
-services as it can (every sample received costs a process about 0.1 ms of CPU here).
---pin puts each worker on its own CPU (as `cellguard run --pin-workers` does).
-usage: python bench/bench_distance_latency.py [CELL] [--seconds S] [--rate HZ] [--pin]
+Prints median and p99 of both. This process takes as little CPU from the services as it can
+(every sample received costs a process about 0.1 ms of CPU here): the joints of every cycle are
+computed before the timed loop, it decodes only the few fields it needs, and it does not listen
+to its own joints; --breakdown also listens to the workers' reports to print where the time
+goes (two more samples a cycle, which the services' two cores feel).
+--pin puts each worker on its own CPU (as `cellguard run --pin-workers` does); --cpu-latency-us 0
+has the services keep idle CPUs polling (as `--cpu-latency-us` on any cycle service does).
+usage: python bench/bench_distance_latency.py [CELL] [--seconds S] [--rate HZ] [--pin] [--cpu-latency-us US] [--breakdown]
 """
 
 from __future__ import annotations
@@ -69,6 +72,8 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rate", type=float, default=None)
     ap.add_argument("--pin", action="store_true", help="pin each worker to its own CPU")
+    ap.add_argument("--cpu-latency-us", type=int, metavar="US", help="the services hold this CPU wake-up latency request (PM QoS)")
+    ap.add_argument("--breakdown", action="store_true", help="also time the workers' reports (costs the services CPU)")
     a = ap.parse_args()
     cell = load_cell(a.cell)
     rate = a.rate or cell.rate_hz
@@ -77,11 +82,12 @@ def main() -> int:
     zconf.write_text('{mode: "peer", timestamping: {enabled: true}}\n')
     procs = [start(["router", "--listen", endpoint], "router listening")]
     try:
+        qos = [] if a.cpu_latency_us is None else ["--cpu-latency-us", str(a.cpu_latency_us)]
         cpus = worker_cpus(len(cell.robots), os.sched_getaffinity(0)) if a.pin else [None] * len(cell.robots)
         for r, cpu in zip(cell.robots, cpus):
             pin = [] if cpu is None else ["--cpus", str(cpu)]
-            procs.append(start(["worker", a.cell, "--robot", r.id, *pin, "-c", str(zconf), "--connect", endpoint], "ready"))
-        procs.append(start(["aggregator", a.cell, "-c", str(zconf), "--connect", endpoint], "aggregator ready"))
+            procs.append(start(["worker", a.cell, "--robot", r.id, *pin, *qos, "-c", str(zconf), "--connect", endpoint], "ready"))
+        procs.append(start(["aggregator", a.cell, *qos, "-c", str(zconf), "--connect", endpoint], "aggregator ready"))
         z = zenoh.open(make_config(str(zconf), [endpoint], [], "peer"))
         sent: dict[int, int] = {}  # cycle -> published (the first robot's joints)
         got: dict[str, dict[int, int]] = {r.id: {} for r in cell.robots}  # received
@@ -107,30 +113,30 @@ def main() -> int:
             rep = head_report.decode(s.payload.to_bytes())
             reports[(rep.robot, rep.cycle)] = (published(s), rep.compute_ns)
 
-        sub = z.declare_subscriber(keys.all_closest(cell.name), on_closest)
-        sub2 = z.declare_subscriber(keys.all_distances(cell.name), on_report)
+        subs = [z.declare_subscriber(keys.all_closest(cell.name), on_closest)]
+        if a.breakdown:
+            subs.append(z.declare_subscriber(keys.all_distances(cell.name), on_report))
         pubs = {r.id: z.declare_publisher(keys.joints(cell.name, r.id)) for r in cell.robots}
-        time.sleep(1.0)
         trajs = {r.id: trajectory(r) for r in cell.robots}
         span = max(t.duration for t in trajs.values())
         period = 1.0 / rate
         n = int(a.seconds * rate)
+        joints = [[(r.id, tuple(map(float, trajs[r.id].position(tau))), tuple(map(float, trajs[r.id].velocity(tau))))
+                   for r in cell.robots] for tau in ((c * period) % span for c in range(n))]
+        time.sleep(1.0)
         t0 = time.perf_counter()
         for cycle in range(n):
-            tau = (cycle * period) % span
             stamp = time.time_ns()
             sent[cycle] = stamp
-            for r in cell.robots:
-                q = trajs[r.id].position(tau)
-                qd = trajs[r.id].velocity(tau)
-                msg = JointState(cell=cell.name, robot=r.id, cycle=cycle, stamp_ns=stamp, received_ns=stamp, positions=tuple(map(float, q)),
-                                 velocities=tuple(map(float, qd)), override=1.0, state="RUN")
-                pubs[r.id].put(encode(msg))
+            for rid, q, qd in joints[cycle]:
+                msg = JointState(cell=cell.name, robot=rid, cycle=cycle, stamp_ns=stamp, received_ns=stamp, positions=q,
+                                 velocities=qd, override=1.0, state="RUN")
+                pubs[rid].put(encode(msg))
             next_t = t0 + (cycle + 1) * period
             while (d := next_t - time.perf_counter()) > 0:
                 time.sleep(min(d, 0.001))
         time.sleep(0.5)
-        for x in (sub, sub2):
+        for x in subs:
             x.undeclare()
         z.close()
     finally:
@@ -149,7 +155,8 @@ def main() -> int:
         v = np.asarray(v, dtype=float) / 1e6
         return f"median {np.median(v):.3f} ms  p99 {np.percentile(v, 99):.3f} ms" if len(v) else "no samples"
 
-    print(f"cell {cell.name}: {n} cycles at {rate:g} Hz, workers {'pinned to CPUs ' + ','.join(map(str, cpus)) if a.pin else 'not pinned'}")
+    qos_text = "" if a.cpu_latency_us is None else f", CPU wake-up latency <= {a.cpu_latency_us} us"
+    print(f"cell {cell.name}: {n} cycles at {rate:g} Hz, workers {'pinned to CPUs ' + ','.join(map(str, cpus)) if a.pin else 'not pinned'}{qos_text}")
     print("JointState published -> Closest published:")
     for rid in got:
         v = [pub_at[rid][c] - sent[c] for c in cycles if c in pub_at[rid]]
@@ -159,6 +166,8 @@ def main() -> int:
     print("JointState published -> Closest received here (one hop more):")
     both_rx = [max(got[r][c] for r in got) - sent[c] for c in cycles if all(c in got[r] for r in got)]
     print(f"  both   {pct(both_rx)}")
+    if not a.breakdown:
+        return 0
     print("where the time goes (medians): joints published -> report published (compute) | report -> closest published")
     for rid in got:
         keys_ = [c for c in cycles if (rid, c) in reports and c in pub_at[rid]]

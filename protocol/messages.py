@@ -12,7 +12,9 @@ from protocol.errors import ProtocolError
 # SCHEMA_VERSION history:
 #   1 - first contract (JointState, ObstaclePose, DistanceReport, Closest, Override,
 #       ControllerCommand, Resume, SimTruth).
-SCHEMA_VERSION = 1
+#   2 - DistanceReport carries the velocities of its two witness points (the worker has the
+#       joints it measured with), so the aggregator needs no joint states.
+SCHEMA_VERSION = 2
 
 # The same name is used as the Zenoh encoding and the MCAP message encoding.
 ENCODING = "json"
@@ -70,6 +72,11 @@ class DistanceReport(Message, frozen=True, kw_only=True):
     other: str  # "obstacle:<id>" or "<robot>:<link>"
     point: Vec3
     other_point: Vec3
+    # m/s in the cell frame: ``point`` moving with ``link`` (from the joint velocities used), and
+    # ``other_point`` with ``other`` (another robot's point velocity, a dynamic obstacle's published
+    # velocity, zero for a static obstacle)
+    point_velocity: Vec3
+    other_velocity: Vec3
     links: dict[str, LinkDistance]
     compute_ns: Ns
     skipped: Annotated[int, msgspec.Meta(ge=0)] = 0  # cycles dropped since the previous report

@@ -25,7 +25,7 @@ VERBS = {
 }
 
 
-# verbs that do a share of every cycle's work, and may be pinned to CPUs (--cpus)
+# verbs that do a share of every cycle's work: they may be pinned to CPUs (--cpus) and ask for fast CPU wake-ups (--cpu-latency-us)
 PINNABLE = {"worker", "aggregator", "decider", "gateway", "sim"}
 
 
@@ -40,9 +40,10 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         if only is None or verb == only:
             importlib.import_module(module).add_arguments(sp)
             if verb in PINNABLE:
-                from services.common.cliargs import add_cpus_argument
+                from services.common.cliargs import add_cpu_latency_argument, add_cpus_argument
 
                 add_cpus_argument(sp)
+                add_cpu_latency_argument(sp)
     return p
 
 
@@ -52,9 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser(only).parse_args(argv)
     mod = importlib.import_module(args._module)
     if args.verb in PINNABLE:
-        from services.common.cliargs import apply_cpus
+        from services.common.cliargs import apply_cpus, hold_cpu_latency
 
-        why = apply_cpus(args.cpus)
+        why = apply_cpus(args.cpus) or hold_cpu_latency(args.cpu_latency_us)
         if why:
             print(f"error: {why}", file=sys.stderr)
             return 2

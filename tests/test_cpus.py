@@ -1,4 +1,4 @@
-"""Pinning services to CPUs: the --cpus list, the launcher's spread of workers, and a real pinned worker."""
+"""Pinning services to CPUs (the --cpus list, the launcher's spread of workers, a real pinned worker) and their CPU wake-up latency request."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import os
 import pytest
 
 from conftest import TWO_ARM
-from services.common.cliargs import apply_cpus, cpu_set
+from services.common.cliargs import apply_cpus, cpu_set, current_cpu_latency_us, hold_cpu_latency
 from services.launcher.main import worker_cpus
 
 
@@ -65,3 +65,26 @@ def test_shutdown_watchdog_ends_a_stuck_teardown_and_a_finished_one_is_left_alon
             "w = shutdown_watchdog('svc', 0.5)\nw.cancel()\ntime.sleep(1.0)\nprint('finished')\n")
     out = subprocess.run([sys.executable, "-c", done], cwd=ROOT, capture_output=True, text=True, timeout=20)
     assert out.returncode == 0 and "finished" in out.stdout and "teardown" not in out.stderr
+
+
+def test_cpu_latency_request_errors_name_the_problem(tmp_path):
+    assert hold_cpu_latency(None) is None
+    assert "must be >= 0" in hold_cpu_latency(-1)
+    why = hold_cpu_latency(0, device=str(tmp_path / "no-such-device"))
+    assert "cannot open" in why and "no-such-device" in why
+
+
+def test_a_worker_holds_its_cpu_latency_request_while_it_runs(spawn, router):
+    """The kernel's target is the smallest request held: 7 us while the worker runs, back to what it was after."""
+    import signal
+
+    before = current_cpu_latency_us()
+    assert before > 7, f"another process holds a CPU latency request of {before} us"
+    w = spawn(["worker", str(TWO_ARM), "--robot", "ur5", "--cpu-latency-us", "7", "--connect", router], name="worker")
+    w.wait_output("ready", timeout=60)
+    assert current_cpu_latency_us() == 7
+    w.p.send_signal(signal.SIGTERM)
+    assert w.p.wait(timeout=20) == 0
+    assert current_cpu_latency_us() == before
+    bad = spawn(["worker", str(TWO_ARM), "--robot", "ur5", "--cpu-latency-us", "-3", "--connect", router], name="bad")
+    assert bad.p.wait(timeout=30) == 2 and "--cpu-latency-us must be >= 0" in bad.output()

@@ -64,6 +64,7 @@ def override(robot: str, cycle: int, t: int, value: float = 0.5) -> Override:
 def distance(robot: str, shard: str, cycle: int, t: int) -> DistanceReport:
     return DistanceReport(cell=CELL, robot=robot, shard=shard, cycle=cycle, stamp_ns=t, distance=0.321, link="wrist_3_link",
                           other="ur10:tool", point=(0.0, 0.1, 0.2), other_point=(0.0, 0.1, 0.5),
+                          point_velocity=(0.0, 0.2, 0.0), other_velocity=(0.0, -0.1, 0.0),
                           links={"wrist_3_link": LinkDistance(0.321, "ur10:tool")}, compute_ns=800_000)
 
 

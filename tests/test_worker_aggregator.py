@@ -9,6 +9,7 @@ from protocol.messages import DistanceReport, JointState, LinkDistance, Obstacle
 from services.aggregator.core import Aggregator
 from services.common.cell import load_cell
 from services.common.engine import Scene
+from services.common.program import trajectory
 from services.common.robot import RobotModel
 from services.worker.core import Worker, parse_shard
 
@@ -111,10 +112,58 @@ def test_shards_union_equals_single_worker(two_arm, scene):
         parse_shard("3/3")
 
 
-def report(cell, robot, shard, cycle, distance=0.3, link="forearm_link", other="obstacle:block", p=(0.0, 0.0, 0.5), q=None):
+def test_worker_gives_witness_velocities_from_the_joints_it_used(two_arm):
+    """Along the programs, each report's witness velocities equal the model's point velocities at the joints of
+    its inputs (FK redone here through RobotModel.frames, not the engine's poses); the other robot's point too."""
+    w = Worker(two_arm, "ur5")
+    models = {r.id: RobotModel(r) for r in two_arm.robots}
+    trajs = {r.id: trajectory(r) for r in two_arm.robots}
+    seen_other_robot_moving = 0
+    for k, tau in enumerate(np.arange(0.0, 6.6, 0.1)):
+        sent = {}
+        for r in two_arm.robots:
+            q, qd = trajs[r.id].position(tau), trajs[r.id].velocity(tau)
+            sent[r.id] = (q, qd)
+            w.on_joints(js(two_arm, r.id, k + 1, q.tolist(), qd.tolist()))
+        rep = w.compute()
+        q, qd = sent["ur5"]
+        assert np.allclose(rep.point_velocity, models["ur5"].point_velocity(q, qd, rep.link, rep.point), atol=1e-12)
+        kind, _, name = rep.other.partition(":")
+        if kind == "ur10":
+            q10, qd10 = sent["ur10"]
+            want = models["ur10"].point_velocity(q10, qd10, name, rep.other_point)
+            assert np.allclose(rep.other_velocity, want, atol=1e-12)
+            seen_other_robot_moving += np.linalg.norm(want) > 1e-3
+        else:
+            assert rep.other_velocity == (0.0, 0.0, 0.0)  # static obstacles
+    assert seen_other_robot_moving > 3
+
+
+def test_worker_gives_a_dynamic_obstacle_its_published_velocity():
+    cell = load_cell(PANEL)
+    w = Worker(cell, "xarm7")
+    q = cell.robots[0].program.waypoints[2].q
+    w.on_obstacle(ObstaclePose(cell="panel", obstacle="clamp", stamp_ns=999 * MS, position=(0.37, 0.0, 0.47), velocity=(0.0, -0.3, 0.0)))
+    w.on_joints(js(cell, "xarm7", 1, q, stamp=1_000 * MS))
+    rep = w.compute()
+    assert rep.other == "obstacle:clamp" and rep.other_velocity == (0.0, -0.3, 0.0) and rep.point_velocity == (0.0, 0.0, 0.0)
+    w.on_obstacle(ObstaclePose(cell="panel", obstacle="clamp", stamp_ns=1_001 * MS, position=(0.37, 0.0, 0.47)))  # no velocity given
+    w.on_joints(js(cell, "xarm7", 2, q, stamp=1_004 * MS))
+    assert w.compute().other_velocity == (0.0, 0.0, 0.0)
+
+
+def test_worker_refuses_joint_velocities_of_the_wrong_length(two_arm, scene):
+    w = Worker(two_arm, "ur5", scene=scene)
+    why = w.on_joints(replace(js(two_arm, "ur5", 1, Q5), velocities=(0.0,) * 5))
+    assert "5 velocities, expected 6" in why and w.compute() is None
+
+
+def report(cell, robot, shard, cycle, distance=0.3, link="forearm_link", other="obstacle:block", p=(0.0, 0.0, 0.5), q=None,
+           vp=(0.0, 0.0, 0.0), vq=(0.0, 0.0, 0.0), inputs=None):
     q = q or (p[0] + distance, p[1], p[2])
     return DistanceReport(cell=cell.name, robot=robot, shard=shard, cycle=cycle, stamp_ns=cycle * 4 * MS, distance=distance,
-                          link=link, other=other, point=p, other_point=q, links={link: LinkDistance(distance, other)}, compute_ns=1)
+                          link=link, other=other, point=p, other_point=q, point_velocity=tuple(vp), other_velocity=tuple(vq),
+                          links={link: LinkDistance(distance, other)}, compute_ns=1, inputs=inputs or {robot: cycle})
 
 
 def test_aggregator_waits_for_every_shard(tmp_path):
@@ -129,73 +178,86 @@ def test_aggregator_waits_for_every_shard(tmp_path):
     p.write_text(yaml.safe_dump(d))
     cell = load_cell(p)
     agg = Aggregator(cell, deadline_ns=8 * MS)
-    agg.on_joints(js(cell, "ur10", 5, Q10), now_ns=0)
     out, why = agg.on_report(report(cell, "ur10", "0of2", 5, 0.4), now_ns=1 * MS)
     assert out == [] and why is None
     out, _ = agg.on_report(report(cell, "ur10", "1of2", 5, 0.2, link="tool"), now_ns=2 * MS)
     assert len(out) == 1 and out[0].complete and out[0].distance == 0.2 and out[0].link == "tool"
     # a cycle whose second shard never comes: incomplete at the deadline, distance 0, shard named
-    agg.on_joints(js(cell, "ur10", 6, Q10), now_ns=4 * MS)
     agg.on_report(report(cell, "ur10", "0of2", 6, 0.4), now_ns=5 * MS)
-    assert agg.tick(now_ns=11 * MS) == []
-    late = agg.tick(now_ns=12 * MS)
+    assert agg.tick(now_ns=12 * MS) == []
+    late = agg.tick(now_ns=13 * MS)
     assert len(late) == 1 and not late[0].complete and late[0].distance == 0.0 and late[0].missing == ("1of2",)
-    assert agg.tick(now_ns=20 * MS) == []  # published once
+    assert agg.tick(now_ns=14 * MS) == []  # published once
     _, why = agg.on_report(report(cell, "ur10", "2of2", 7), now_ns=21 * MS)
     assert "unknown shard" in why
+    out, _ = agg.on_report(report(cell, "ur10", "1of2", 6, 0.1), now_ns=22 * MS)
+    assert out == []  # cycle 6 was published (incomplete): a late shard does not publish it again
 
 
 def test_aggregator_unknown_objects_make_it_incomplete(two_arm):
     agg = Aggregator(two_arm, deadline_ns=8 * MS)
-    agg.on_joints(js(two_arm, "ur5", 1, Q5), 0)
     rep = replace(report(two_arm, "ur5", "0of1", 1), unknown=("ur10",))
     out, _ = agg.on_report(rep, 0)
     assert not out[0].complete and out[0].distance == 0.0 and "unknown:ur10" in out[0].missing
 
 
-def test_witness_velocities_and_approach_sign(two_arm):
-    model = RobotModel(two_arm.robot("ur5"))
-    q = np.array(Q5)
-    qd = np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0])  # panning
-    T = model.fk(q)["tool"]
-    p = (T @ [0.0, 0.0, 0.15, 1.0])[:3]
-    v = model.point_velocity(q, qd, "tool", p)
+def test_approach_sign_and_link_speed_from_the_report_velocities(two_arm):
+    p = np.array([0.2, -0.3, 0.5])
+    v = np.array([0.3, 0.1, -0.2])
     for sign in (+1, -1):
         agg = Aggregator(two_arm, deadline_ns=8 * MS)
-        # the obstacle point lies along the tool point's own velocity (approach) or against it (recede)
+        # the obstacle point lies along the link point's own velocity (approach) or against it (recede)
         other = p + sign * 0.2 * v / np.linalg.norm(v)
-        agg.on_joints(js(two_arm, "ur5", 1, q, qd.tolist()), 0)
-        out, _ = agg.on_report(report(two_arm, "ur5", "0of1", 1, 0.2, link="tool", p=tuple(p), q=tuple(other)), 0)
+        out, _ = agg.on_report(report(two_arm, "ur5", "0of1", 1, 0.2, link="tool", p=tuple(p), q=tuple(other), vp=v), 0)
         c = out[0]
         assert c.complete and np.allclose(c.point_velocity, v) and c.other_velocity == (0.0, 0.0, 0.0)
         assert c.approach_speed == pytest.approx(sign * np.linalg.norm(v))
         assert c.link_speed == pytest.approx(np.linalg.norm(v))
-
-
-def test_other_robot_point_velocity_and_finite_differences(two_arm):
+    # both points moving: the relative velocity along the separation counts
     agg = Aggregator(two_arm, deadline_ns=8 * MS)
-    m10 = RobotModel(two_arm.robot("ur10"))
-    qd10 = [0.0, 0.3, 0.0, 0.0, 0.0, 0.0]
-    for cyc, speed in ((1, 0.1), (2, 0.2), (3, 0.4)):
-        qd5 = [speed, 0, 0, 0, 0, 0]
-        agg.on_joints(js(two_arm, "ur5", cyc, Q5, qd5), 0)
-        agg.on_joints(js(two_arm, "ur10", cyc, Q10, qd10), 0)
-        p10 = tuple((m10.fk(Q10)["forearm_link"] @ [0, 0, 0.2, 1])[:3])
-        rep = replace(report(two_arm, "ur5", "0of1", cyc, 0.3, link="tool", p=(0.3, -0.3, 0.4), q=p10), other="ur10:forearm_link")
-        out, _ = agg.on_report(rep, 0)
-        c = out[0]
-        assert np.allclose(c.other_velocity, m10.point_velocity(Q10, qd10, "forearm_link", p10))
-    # accel and jerk from the link speed over the joint stamps (4 ms apart)
-    assert c.link_accel != 0.0 and c.link_jerk != 0.0
+    out, _ = agg.on_report(report(two_arm, "ur5", "0of1", 1, 0.3, p=(0.0, 0.0, 0.5), q=(0.3, 0.0, 0.5), vp=(0.1, 0.0, 0.0),
+                                  vq=(-0.2, 0.5, 0.0), other="ur10:tool"), 0)
+    assert out[0].approach_speed == pytest.approx(0.3) and out[0].other_velocity == (-0.2, 0.5, 0.0)
 
 
-def test_a_report_that_overtakes_its_joints_waits_for_them(two_arm):
+def test_finite_differences_of_the_link_speed(two_arm):
+    agg = Aggregator(two_arm, deadline_ns=8 * MS)
+    speeds = (0.1, 0.2, 0.4)
+    for cyc, speed in enumerate(speeds, start=1):
+        out, _ = agg.on_report(report(two_arm, "ur5", "0of1", cyc, vp=(speed, 0.0, 0.0)), 0)
+    c = out[0]
+    dt = 4e-3  # report stamps 4 ms apart
+    assert c.link_accel == pytest.approx((0.4 - 0.2) / dt)
+    assert c.link_jerk == pytest.approx(((0.4 - 0.2) / dt - (0.2 - 0.1) / dt) / dt)
+
+
+def test_another_robots_report_makes_a_silent_robots_cycle_known(two_arm):
+    """The ur5's worker is gone: the ur10's reports say they used the ur5's cycles, so those go out incomplete."""
     agg = Aggregator(two_arm, deadline_ns=16 * MS)
-    out, _ = agg.on_report(report(two_arm, "ur5", "0of1", 3, 0.3), now_ns=0)
-    assert out == []  # no joints of cycle 3 yet: no velocities to give
-    out, why = agg.on_joints(js(two_arm, "ur5", 3, Q5), now_ns=1 * MS)
-    assert why is None and len(out) == 1 and out[0].complete and out[0].cycle == 3
-    # and if they never come, the deadline says so
-    agg.on_report(report(two_arm, "ur5", "0of1", 4, 0.3), now_ns=2 * MS)
+    agg.on_report(report(two_arm, "ur5", "0of1", 2), now_ns=0)
+    agg.on_report(report(two_arm, "ur10", "0of1", 2), now_ns=0)
+    agg.on_report(report(two_arm, "ur10", "0of1", 3, inputs={"ur10": 3, "ur5": 3}), now_ns=4 * MS)
+    assert agg.tick(now_ns=19 * MS) == []
     late = agg.tick(now_ns=20 * MS)
-    assert len(late) == 1 and not late[0].complete and late[0].missing == ("joints",)
+    assert [(c.robot, c.cycle, c.complete, c.missing, c.distance) for c in late] == [("ur5", 3, False, ("0of1",), 0.0)]
+
+
+def test_a_robot_that_goes_silent_is_incomplete_once_a_deadline():
+    cell = load_cell(PANEL)
+    agg = Aggregator(cell, deadline_ns=40 * MS)  # 4 cycles at 100 Hz
+    out, _ = agg.on_report(report(cell, "xarm7", "0of1", 7), now_ns=0)
+    assert out[0].complete
+    assert agg.tick(now_ns=39 * MS) == []
+    late = agg.tick(now_ns=40 * MS)
+    assert [(c.cycle, c.complete, c.missing) for c in late] == [(8, False, ("0of1",))]
+    assert agg.tick(now_ns=79 * MS) == []
+    assert [c.cycle for c in agg.tick(now_ns=80 * MS)] == [9]
+    # the worker comes back: its cycles are newer than any the silence spoke for
+    out, _ = agg.on_report(report(cell, "xarm7", "0of1", 17), now_ns=90 * MS)
+    assert out[0].complete and out[0].cycle == 17
+    # a deadline shorter than a cycle does not get ahead of the real cycles: silence waits two cycles
+    quick = Aggregator(cell, deadline_ns=1 * MS)
+    quick.on_report(report(cell, "xarm7", "0of1", 1), now_ns=0)
+    assert quick.tick(now_ns=10 * MS) == []
+    out, _ = quick.on_report(report(cell, "xarm7", "0of1", 2), now_ns=10 * MS)
+    assert out[0].complete

@@ -7,12 +7,12 @@ import time
 
 from protocol import keys
 from protocol.errors import ProtocolError
-from protocol.messages import DistanceReport, JointState, ObstaclePose, decode
+from protocol.messages import DistanceReport, decode
 from services.common.cell import CellError, load_cell
 from services.common.loglimit import LogLimiter
 from services.common.zenoh_io import Inbox, Outbox, add_zenoh_arguments, warn, instance_id, liveliness_token, open_session, stop_flag
 
-JOINTS, POSE, REPORT = 0, 1, 2
+REPORT = 0
 
 
 def add_arguments(p) -> None:
@@ -49,8 +49,8 @@ def run(args) -> int:
     session = session or open_session(args)
     stop = stop_flag()
     inbox = Inbox(session)
-    inbox.subscribe(keys.all_joints(cell.name), JOINTS)
-    inbox.subscribe(keys.all_obstacle_poses(cell.name), POSE)
+    # Only the reports: they carry the witness velocities and which cycles they used (every
+    # other subscription would cost this process about 0.1 ms of CPU a sample).
     inbox.subscribe(keys.all_distances(cell.name), REPORT)
     out = Outbox(session)
     token = liveliness_token(session, keys.alive(cell.name, "aggregator", instance_id()))
@@ -72,20 +72,10 @@ def run(args) -> int:
                 tag, sample = item
                 now = time.time_ns()
                 try:
-                    payload = sample.payload.to_bytes()
-                    why = None
-                    if tag == REPORT:
-                        closest, why = agg.on_report(decode(payload, DistanceReport), now)
-                        for c in closest:
-                            out.put(keys.closest(cell.name, c.robot), c)
-                            published += 1
-                    elif tag == JOINTS:
-                        closest, why = agg.on_joints(decode(payload, JointState), now)
-                        for c in closest:
-                            out.put(keys.closest(cell.name, c.robot), c)
-                            published += 1
-                    else:
-                        why = agg.on_obstacle(decode(payload, ObstaclePose))
+                    closest, why = agg.on_report(decode(sample.payload.to_bytes(), DistanceReport), now)
+                    for c in closest:
+                        out.put(keys.closest(cell.name, c.robot), c)
+                        published += 1
                     if why:
                         log("refused", f"{sample.key_expr}: {why}")
                 except ProtocolError as exc:

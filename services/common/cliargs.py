@@ -60,3 +60,44 @@ def apply_cpus(cpus: set[int] | None) -> str | None:
     except OSError as exc:
         return f"--cpus: {exc}"
     return None
+
+
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+_held: list[int] = []  # open PM QoS requests: a request lasts while its file stays open
+
+
+def add_cpu_latency_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cpu-latency-us", type=int, metavar="US",
+                   help="while running, ask the kernel to keep idle CPUs within US microseconds of waking up "
+                        "(PM QoS through /dev/cpu_dma_latency; 0 keeps them polling, as low-latency tuning profiles do). "
+                        "A cycle's work that starts on a CPU waking from a deep idle state runs slower. Needs root")
+
+
+def hold_cpu_latency(us: int | None, device: str = CPU_LATENCY_DEVICE) -> str | None:
+    """Hold a CPU wake-up latency request of ``us`` microseconds for the life of this process; returns why it failed, or None."""
+    if us is None:
+        return None
+    if us < 0:
+        return f"--cpu-latency-us must be >= 0, got {us}"
+    import os
+    import struct
+
+    try:
+        fd = os.open(device, os.O_WRONLY)
+    except OSError as exc:
+        return f"--cpu-latency-us: cannot open {device} ({exc.strerror}); it needs root and a kernel with PM QoS"
+    try:
+        os.write(fd, struct.pack("i", us))
+    except OSError as exc:
+        os.close(fd)
+        return f"--cpu-latency-us: writing {us} to {device} failed ({exc.strerror})"
+    _held.append(fd)
+    return None
+
+
+def current_cpu_latency_us(device: str = CPU_LATENCY_DEVICE) -> int:
+    """The kernel's current CPU wake-up latency target (the smallest request held by any process)."""
+    import struct
+
+    with open(device, "rb") as f:
+        return struct.unpack("i", f.read(4))[0]

@@ -357,7 +357,7 @@ def _segment_triangle(p0, p1, tri):
 def _fast_fk(model: RobotModel):
     """FK as products of the model's per-joint factors: child = parent @ (M0 + cos*Mc + sin*Ms), without its checks.
 
-    Returns a function q -> {link: 4x4} for the model's geometry links, or None when the model
+    Returns a function q -> {link: 4x4} for every link of the model, or None when the model
     does not have the expected structure or disagrees with RobotModel.fk (then that is used).
     """
     try:
@@ -387,7 +387,7 @@ def _fast_fk(model: RobotModel):
                 T[child] = P @ (M0 + (q[idx] * mult + off) * Ms)
         if tool_link is not None:
             T[TOOL_LINK] = T[tool_link] @ tool_pose
-        return {ln: T[ln] for ln in links}
+        return T
 
     rng = np.random.default_rng(0)
     n = len(model.joint_names)
@@ -419,6 +419,7 @@ class Scene:
                 self._add(f"{r.id}:{ln}", r.id, ln, mesh)
         self._fk = {r.id: _fast_fk(self.models[r.id]) for r in cell.robots}
         self._q: dict[str, tuple] = {}
+        self._poses: dict[str, dict[str, np.ndarray]] = {}
         self._link_bodies = {r.id: [(self.whole[f"{r.id}:{ln}"]) for ln in self.models[r.id].links] for r in cell.robots}
         for o in cell.obstacles:
             self._add(f"obstacle:{o.id}", None, o.id, obstacle_mesh(o))
@@ -475,6 +476,7 @@ class Scene:
             for ln in m.links:
                 self.whole[f"{rid}:{ln}"].set_pose(T[ln])
             self._q.pop(rid, None)
+            self._poses[rid] = T
             return
         if self._q.get(rid) == qt:
             self._gen -= 1
@@ -483,6 +485,11 @@ class Scene:
         for b in self._link_bodies[rid]:
             b.set_pose(T[b.link])
         self._q[rid] = qt
+        self._poses[rid] = T
+
+    def robot_poses(self, rid: str) -> dict[str, np.ndarray]:
+        """link2cell of every link of a robot (geometry or not) at the joints last set, e.g. for point velocities."""
+        return self._poses[rid]
 
     def set_obstacle(self, oid: str, T: np.ndarray) -> None:
         T = np.asarray(T, dtype=float)

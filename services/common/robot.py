@@ -227,16 +227,22 @@ class RobotModel:
     def point_velocity(self, q, qd, link: str, point, frames=None) -> np.ndarray:
         """Velocity in the cell frame of a point fixed to ``link`` (given in the cell frame) at joints q, qd.
 
-        ``frames``: this model's ``frames(q)`` if the caller already has them.
+        ``frames``: this model's ``frames(q)`` if the caller already has them, or ``(poses, None)``
+        with the link2cell pose of every link at q (each joint's axis and origin are then read
+        off its child link's pose, where the joint frame has them).
         """
         qd = self._check(qd)
-        _, axes = frames if frames is not None else self.frames(q)
+        T, axes = frames if frames is not None else self.frames(q)
         px, py, pz = (float(c) for c in point)
         vx = vy = vz = 0.0
         for k in self._ancestors[link]:
             j = self._chain[k]
             rate = float(qd[j.index]) * j.multiplier
-            axis, origin = axes[k]
+            if axes is not None:
+                axis, origin = axes[k]
+            else:
+                C = T[j.child]
+                axis, origin = C[:3, :3] @ j.axis, C[:3, 3]
             ax, ay, az = float(axis[0]), float(axis[1]), float(axis[2])
             if j.kind == "revolute":
                 # rate * axis x (p - origin), written out: np.cross costs more than the rest of this call

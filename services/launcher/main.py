@@ -33,6 +33,9 @@ def add_arguments(p) -> None:
     p.add_argument("--pin-workers", action="store_true",
                    help="pin each distance worker to its own CPU (round robin over the CPUs this process may use)")
     p.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up if the programs have not finished after S seconds")
+    from services.common.cliargs import add_cpu_latency_argument
+
+    add_cpu_latency_argument(p)  # held by this process for the whole run: the kernel applies it to every CPU
 
 
 def worker_cpus(n: int, available) -> list[int]:
@@ -99,6 +102,12 @@ def run(args) -> int:
         return 2
     if args.duration is not None and not args.duration > 0:
         print("error: --duration must be > 0", file=sys.stderr)
+        return 2
+    from services.common.cliargs import hold_cpu_latency
+
+    why = hold_cpu_latency(args.cpu_latency_us)
+    if why:
+        print(f"error: {why}", file=sys.stderr)
         return 2
     logdir = Path(args.logs) if args.logs else Path(tempfile.mkdtemp(prefix="cellguard-run-"))
     logdir.mkdir(parents=True, exist_ok=True)

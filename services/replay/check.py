@@ -81,7 +81,7 @@ def check(path: str) -> CheckResult:
 
 def _check_workers(cell, msgs, res: CheckResult) -> None:
     from services.common.engine import Scene
-    from services.worker.core import Worker, _Pose
+    from services.worker.core import ZERO, Worker, _Pose
 
     joints = {(m.robot, m.cycle): m for _, k, _, m in msgs if k.kind == "joints"}
     poses = {(m.obstacle, m.stamp_ns): m for _, k, _, m in msgs if k.kind == "obstacle_pose"}
@@ -100,7 +100,7 @@ def _check_workers(cell, msgs, res: CheckResult) -> None:
             res.skipped["distance reports"] += 1
             continue
         w.state.joints = dict(js)
-        w.state.poses = {o: _Pose(p.stamp_ns, quat_matrix(p.position, p.orientation)) for o, p in ps.items()}
+        w.state.poses = {o: _Pose(p.stamp_ns, quat_matrix(p.position, p.orientation), tuple(p.velocity or ZERO)) for o, p in ps.items()}
         w.state.last_cycle = rep.cycle - rep.skipped - 1
         got = w.compute()
         _same_report(topic, rep, got)
@@ -123,6 +123,9 @@ def _same_report(topic: str, want: DistanceReport, got: DistanceReport) -> None:
     for a, b in ((want.point, got.point), (want.other_point, got.other_point)):
         if any(abs(x - y) > DIST_TOL for x, y in zip(a, b)):
             raise Mismatch(topic, want.cycle, f"witness point recorded {a}, recomputed {b}")
+    for a, b in ((want.point_velocity, got.point_velocity), (want.other_velocity, got.other_velocity)):
+        if any(abs(x - y) > FLOAT_TOL * max(1.0, abs(x)) for x, y in zip(a, b)):
+            raise Mismatch(topic, want.cycle, f"witness velocity recorded {a}, recomputed {b}")
 
 
 # ----------------------------------------------------------------------------- aggregator
@@ -132,43 +135,15 @@ def _check_aggregator(cell, msgs, res: CheckResult) -> None:
     from services.aggregator.core import Aggregator
 
     agg = Aggregator(cell, deadline_ns=1)
-    joints = {(m.robot, m.cycle): (t, m) for t, k, _, m in msgs if k.kind == "joints"}
     reports = defaultdict(list)
     for t, k, _, m in msgs:
         if k.kind == "distance":
             reports[(m.robot, m.cycle)].append((t, m))
-    robots = [r.id for r in cell.robots]
     before: dict[str, Closest] = {}  # per robot the last complete Closest recorded, checked or not
     for t, k, topic, m in msgs:
-        if k.kind == "obstacle_pose":
-            agg.on_obstacle(m)
-            continue
         if k.kind != "closest":
             continue
-        # Acceleration and jerk are differences to the robot's previous complete Closest: start each cycle
-        # from the recorded one, so a cycle the trace cannot reproduce (its joints were not recorded) does
-        # not change what the next one is compared with.
-        prev = before.get(m.robot)
-        if m.complete:
-            before[m.robot] = m
-            if prev is None:
-                m = msgspec.structs.replace(m, link_accel=0.0, link_jerk=0.0)  # the first: nothing to difference with
-                res.skipped["first closest of a robot (acceleration and jerk need the one before)"] += 1
-            else:
-                _seed(agg, prev)
-            needed = [joints.get((r, m.cycle)) for r in robots]
-            reps = [rep for _, rep in reports.get((m.robot, m.cycle), [])]
-            if needed[robots.index(m.robot)] is None or not reps:
-                res.skipped["closest"] += 1
-                continue
-            for j in needed:
-                if j is not None:
-                    agg.on_joints(j[1], t)
-            out = []
-            for rep in reps:
-                got, _ = agg.on_report(rep, t)
-                out += got
-        else:
+        if not m.complete:
             # Which shards had come in when the deadline struck depends on arrival order at the
             # aggregator, which no other subscriber sees; what must hold is that it said "incomplete"
             # with distance 0, so that the decider held.
@@ -176,9 +151,29 @@ def _check_aggregator(cell, msgs, res: CheckResult) -> None:
                 raise Mismatch(topic, m.cycle, f"incomplete Closest with distance {m.distance} and missing {m.missing}")
             res.skipped["incomplete closest (arrival-order dependent, checked: distance 0)"] += 1
             continue
+        # Acceleration and jerk are differences to the robot's previous complete Closest: start each cycle
+        # from the recorded one, so a cycle the trace cannot reproduce (its reports were not recorded) does
+        # not change what the next one is compared with.
+        prev = before.get(m.robot)
+        before[m.robot] = m
+        if prev is None:
+            m = msgspec.structs.replace(m, link_accel=0.0, link_jerk=0.0)  # the first: nothing to difference with
+            res.skipped["first closest of a robot (acceleration and jerk need the one before)"] += 1
+        else:
+            _seed(agg, prev)
+        reps = [rep for _, rep in reports.get((m.robot, m.cycle), [])]
+        if not reps:
+            res.skipped["closest"] += 1
+            continue
+        agg.robots[m.robot].pending.clear()
+        agg.robots[m.robot].last_cycle = -1
+        out = []
+        for rep in reps:
+            got, _ = agg.on_report(rep, t)
+            out += got
         mine = [c for c in out if c.robot == m.robot and c.cycle == m.cycle]
         if not mine:
-            raise Mismatch(topic, m.cycle, "recorded a Closest, the aggregator step published none from the same inputs")
+            raise Mismatch(topic, m.cycle, "recorded a Closest, the aggregator step published none from the same reports")
         _same_closest(topic, m, mine[-1])
         res.closest += 1
 

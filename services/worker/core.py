@@ -24,10 +24,14 @@ def parse_shard(text: str) -> tuple[int, int]:
     return int(k), int(n)
 
 
+ZERO = (0.0, 0.0, 0.0)
+
+
 @dataclass
 class _Pose:
     stamp_ns: int
     T: np.ndarray
+    velocity: tuple[float, float, float] = ZERO  # as published (zero when the source gives none)
 
 
 @dataclass
@@ -64,8 +68,11 @@ class Worker:
         """Take a joint state; returns why it was refused, or None."""
         if msg.cell != self.cell.name or msg.robot not in self._joint_counts:
             return self._refuse(f"joints for unknown cell/robot {msg.cell}/{msg.robot}")
-        if len(msg.positions) != self._joint_counts[msg.robot]:
-            return self._refuse(f"joints of {msg.robot}: {len(msg.positions)} values, expected {self._joint_counts[msg.robot]}")
+        n = self._joint_counts[msg.robot]
+        if len(msg.positions) != n:
+            return self._refuse(f"joints of {msg.robot}: {len(msg.positions)} values, expected {n}")
+        if len(msg.velocities) != n:
+            return self._refuse(f"joints of {msg.robot}: {len(msg.velocities)} velocities, expected {n}")
         old = self.state.joints.get(msg.robot)
         if old is not None and msg.cycle < old.cycle:
             return self._refuse(f"joints of {msg.robot}: cycle {msg.cycle} older than {old.cycle}")
@@ -84,7 +91,7 @@ class Worker:
             T = quat_matrix(msg.position, msg.orientation)
         except ValueError as exc:
             return self._refuse(f"pose of {msg.obstacle}: {exc}")
-        self.state.poses[msg.obstacle] = _Pose(msg.stamp_ns, T)
+        self.state.poses[msg.obstacle] = _Pose(msg.stamp_ns, T, tuple(msg.velocity) if msg.velocity is not None else ZERO)
         return None
 
     def _refuse(self, why: str) -> str:
@@ -117,6 +124,7 @@ class Worker:
         unknown = []
         inputs: dict[str, int] = {}
         poses: dict[str, int] = {}
+        used: dict[str, JointState] = {}
         for r in self.cell.robots:
             js = self.state.joints.get(r.id)
             if js is not None and js.cycle > cycle:
@@ -128,6 +136,7 @@ class Worker:
             self.scene.set_enabled_robot(r.id, True)
             self.scene.set_robot(r.id, js.positions)
             inputs[r.id] = js.cycle
+            used[r.id] = js
         for oid in self.dynamic:
             pose = self.state.poses.get(oid)
             name = f"obstacle:{oid}"
@@ -147,10 +156,10 @@ class Worker:
         skipped = 0 if self.state.last_cycle < 0 else max(cycle - self.state.last_cycle - 1, 0)
         self.state.last_cycle = cycle
         if res is None:
-            zero = (0.0, 0.0, 0.0)
+            zero = ZERO
             return DistanceReport(
                 cell=self.cell.name, robot=self.robot, shard=self.shard, cycle=cycle, stamp_ns=stamp, distance=0.0,
-                link=self.links[0], other="unknown", point=zero, other_point=zero,
+                link=self.links[0], other="unknown", point=zero, other_point=zero, point_velocity=zero, other_velocity=zero,
                 links={ln: LinkDistance(0.0, "unknown") for ln in self.links},
                 compute_ns=max(int(timer() - t0), 0), skipped=skipped, unknown=tuple(unknown) or ("everything",),
                 inputs=inputs, poses=poses,
@@ -166,6 +175,8 @@ class Worker:
             other=res.other,
             point=res.point,
             other_point=res.other_point,
+            point_velocity=self._velocity(used[self.robot], res.link, res.point),
+            other_velocity=self._other_velocity(used, res.other, res.other_point),
             links={ln: LinkDistance(r.distance, r.other) for ln, r in res.links.items()},
             compute_ns=max(int(timer() - t0), 0),
             skipped=skipped,
@@ -173,3 +184,16 @@ class Worker:
             inputs=inputs,
             poses=poses,
         )
+
+    def _velocity(self, js: JointState, link: str, point) -> tuple[float, float, float]:
+        """A point fixed to ``link`` of robot ``js.robot``, moving with the velocities of the joints just measured with."""
+        poses = self.scene.robot_poses(js.robot)  # FK at js.positions, done by the query
+        v = self.scene.models[js.robot].point_velocity(js.positions, js.velocities, link, point, (poses, None))
+        return (float(v[0]), float(v[1]), float(v[2]))
+
+    def _other_velocity(self, used: dict[str, JointState], other: str, point) -> tuple[float, float, float]:
+        kind, _, name = other.partition(":")
+        if kind == "obstacle":
+            pose = self.state.poses.get(name)  # the pose just measured against (a static obstacle has none)
+            return pose.velocity if pose is not None else ZERO
+        return self._velocity(used[kind], name, point)
