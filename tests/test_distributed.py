@@ -107,9 +107,13 @@ def test_workers_and_shards_give_the_engine_answer(spawn, router, zsession, tmp_
                 continue  # shards of this cycle that saw different joints are not comparable to each other
             ref = scene.exhaustive(rid)
             if rid == "ur10" and {"0of2", "1of2", "0of1"} <= set(shards):
+                # equal up to rounding: each worker's engine reaches a minimum by its own path (a certified hull
+                # value or the BVH distance, from what it carried over from its own last cycles)
                 merged = {**shards["0of2"].links, **shards["1of2"].links}
-                assert {k: v.distance for k, v in merged.items()} == {k: v.distance for k, v in shards["0of1"].links.items()}
-                assert min(shards["0of2"].distance, shards["1of2"].distance) == shards["0of1"].distance
+                whole = shards["0of1"].links
+                assert set(merged) == set(whole)
+                assert all(abs(v.distance - whole[k].distance) <= 1e-12 for k, v in merged.items())
+                assert abs(min(shards["0of2"].distance, shards["1of2"].distance) - shards["0of1"].distance) <= 1e-12
             for rep in shards.values():
                 for ln, v in rep.links.items():
                     assert abs(v.distance - ref.links[ln].distance) <= 1e-9

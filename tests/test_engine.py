@@ -6,7 +6,7 @@ import trimesh
 
 from conftest import PANEL, TWO_ARM
 from services.common.cell import load_cell, quat_matrix
-from services.common.engine import Scene, exact_pair
+from services.common.engine import Scene, exact_pair, reference_pair
 
 TOL = 1e-9
 
@@ -103,6 +103,33 @@ def test_contact_is_zero_with_a_contact_point(two_arm):
     assert got.point == got.other_point
 
 
+def test_exact_pair_asks_for_collision_first_and_agrees_with_the_distance_query(two_arm):
+    """Every link pair of the two arms through their open-loop collision: the engine's exact pair (collision query
+    first) gives the reference's distance, contact included, and a contact point on both surfaces."""
+    from services.common.program import trajectory
+
+    cell = two_arm.cell
+    trajs = {r.id: trajectory(r) for r in cell.robots}
+    contacts = apart = 0
+    for tau in np.arange(3.7, 4.5, 0.1):
+        for r in cell.robots:
+            two_arm.set_robot(r.id, trajs[r.id].position(tau))
+        for a in two_arm.own("ur10"):
+            for b in two_arm.own("ur5"):
+                d, p, q = exact_pair(a, b)
+                ref, _, _ = reference_pair(a, b)
+                assert abs(d - ref) <= TOL, (tau, a.name, b.name, d, ref)
+                if d == 0.0:
+                    contacts += 1
+                    assert np.array_equal(p, q)
+                    for name in (a.name, b.name):
+                        _, dist, _ = trimesh.proximity.closest_point(world_mesh(two_arm, name), [p])
+                        assert dist[0] <= 1e-7, (tau, name, dist[0])
+                else:
+                    apart += 1
+    assert contacts > 5 and apart > 100
+
+
 def test_link_subsets_union_equals_whole(two_arm):
     rng = np.random.default_rng(5)
     for r in two_arm.cell.robots:
@@ -168,7 +195,7 @@ def test_consecutive_cycles_with_memory_equal_exhaustive(two_arm):
     steps = _program_steps(two_arm.cell, 3.6, 4.6, 0.004)
     steps.append({r.id: r.program.waypoints[0].q for r in two_arm.cell.robots})
     steps += _program_steps(two_arm.cell, 4.6, 4.64, 0.004)
-    contacts = checked = 0
+    contacts = checked = touching = 0
     for k, q in enumerate(steps):
         for rid, v in q.items():
             two_arm.set_robot(rid, v)
@@ -177,10 +204,12 @@ def test_consecutive_cycles_with_memory_equal_exhaustive(two_arm):
                 got, _ = assert_equal_to_exhaustive(two_arm, r.id)
                 assert_witnesses(two_arm, r.id, got)
                 contacts += got.distance == 0.0
+                touching += got.stats["touching"]  # links answered by last query's touching parts
                 checked += 1
             else:
                 two_arm.query(r.id)  # memory builds up between the checked cycles too
     assert 0 < contacts < checked - 10  # the sequence passes through contact and well out of it
+    assert touching > 0
 
 
 def test_memory_saves_work_and_changes_no_result(two_arm):

@@ -283,29 +283,49 @@ class QueryResult:
 
 
 def exact_pair(a: Body, b: Body) -> tuple[float, np.ndarray, np.ndarray]:
-    """python-fcl BVH distance with contact as 0 and witness points in the cell frame."""
-    a.sync()
-    b.sync()
+    """python-fcl BVH distance with contact as 0 and witness points in the cell frame.
+
+    Meshes that intersect are found by a collision query first: it stops at the first pair of
+    triangles that meet (about 20 us here, where the distance query of such a pair takes 100 us,
+    and costs 1-6 us on a pair that turns out apart).
+    """
+    pt = touching(a, b)
+    if pt is not None:
+        return 0.0, pt, pt.copy()
     res = fcl.DistanceResult()
     d = fcl.distance(a.obj, b.obj, _REQ, res)
     if d <= 0.0:
-        return 0.0, *_contact_point(a, b, res)
+        # touching within the distance query's own tolerance, no triangles crossing: its nearest point
+        p = np.asarray(res.nearest_points[0], dtype=float)
+        return 0.0, p, p.copy()
     return d, np.asarray(res.nearest_points[0], dtype=float), np.asarray(res.nearest_points[1], dtype=float)
 
 
-def _contact_point(a: Body, b: Body, res) -> tuple[np.ndarray, np.ndarray]:
-    """A point on both surfaces where they meet: on an edge of one colliding triangle where it pierces the other."""
+def touching(a: Body, b: Body) -> np.ndarray | None:
+    """A point where the two meshes' triangles meet, or None when no triangles cross (python-fcl collision query)."""
+    a.sync()
+    b.sync()
     cres = fcl.CollisionResult()
     if fcl.collide(a.obj, b.obj, _COLL_REQ, cres) and cres.contacts:
-        c = cres.contacts[0]
-        ta = a.R @ a.mesh.vertices[a.mesh.faces[c.b1]].T
-        tb = b.R @ b.mesh.vertices[b.mesh.faces[c.b2]].T
-        pt = _triangles_meet((ta.T + a.t), (tb.T + b.t))
-        if pt is None:
-            pt = np.asarray(c.pos, dtype=float)
-        return pt, pt.copy()
-    p = np.asarray(res.nearest_points[0], dtype=float)
-    return p, p.copy()
+        return _contact_point(a, b, cres.contacts[0])
+    return None
+
+
+def reference_pair(a: Body, b: Body) -> tuple[float, np.ndarray, np.ndarray]:
+    """The reference: python-fcl's BVH distance query alone (contact as 0), nothing else asked first."""
+    a.sync()
+    b.sync()
+    res = fcl.DistanceResult()
+    d = max(fcl.distance(a.obj, b.obj, _REQ, res), 0.0)
+    return d, np.asarray(res.nearest_points[0], dtype=float), np.asarray(res.nearest_points[1], dtype=float)
+
+
+def _contact_point(a: Body, b: Body, c) -> np.ndarray:
+    """A point on both surfaces where they meet: on an edge of one colliding triangle where it pierces the other."""
+    ta = a.R @ a.mesh.vertices[a.mesh.faces[c.b1]].T
+    tb = b.R @ b.mesh.vertices[b.mesh.faces[c.b2]].T
+    pt = _triangles_meet((ta.T + a.t), (tb.T + b.t))
+    return np.asarray(c.pos, dtype=float) if pt is None else pt
 
 
 def _triangles_meet(t1: np.ndarray, t2: np.ndarray) -> np.ndarray | None:
@@ -542,7 +562,7 @@ class Scene:
         own, others = self.own(rid, links), self.others(rid)
         if not others:
             raise ValueError(f"robot {rid}: nothing else in the cell to measure against")
-        stats = {"pairs": len(own) * len(others), "hull": 0, "certified": 0, "split": 0, "exact": 0, "cached": 0}
+        stats = {"pairs": len(own) * len(others), "hull": 0, "certified": 0, "split": 0, "exact": 0, "cached": 0, "touching": 0}
         mem = self._memory.get(ckey)
         okey = tuple(b.slot for b in others)
         if mem is not None and mem[3] == okey:
@@ -554,10 +574,10 @@ class Scene:
                 np.maximum(init, self._bounds0(own, others), out=init)
             memory = mem[4]
         else:
-            move, memory = None, ({}, {})
+            move, memory = None, ({}, {}, {})
             init = self._bounds0(own, others)
         rows = init.tolist()
-        learned: tuple = ({}, {})
+        learned: tuple = ({}, {}, {})
         per_link = {a.link: self._link_min(a, others, rows[i], stats, memory, move, learned) for i, a in enumerate(own)}
         # rows now hold every whole pair's best proven bound of this query
         self._memory[ckey] = (self._Rs.copy(), self._ts.copy(), np.array(rows), okey, learned)
@@ -627,9 +647,20 @@ class Scene:
         # less how far each side can have moved since (``move``), is a lower bound now too; and
         # a pair whose hulls could not be certified then is split again without asking its hulls
         # (for at most PLAN_AGE queries in a row). ``learned`` collects this query's.
-        carried, plans = memory
-        bounds, splits = learned
+        # A link that touched something last query (two parts whose triangles met) asks those two
+        # parts first: still touching, 0 is its minimum and nothing else needs looking at.
+        carried, plans, touched_before = memory
+        bounds, splits, touched = learned
         push, pop = heapq.heappush, heapq.heappop
+        best = math.inf
+        found = None
+        hint = touched_before.get(link.slot)
+        if hint is not None and any(o is hint[1].src for o in others):
+            d, p, q = self._exact_cached(hint[0], hint[1], stats)
+            if d == 0.0:
+                stats["touching"] += 1
+                touched[link.slot] = hint
+                return PairResult(0.0, hint[1].name, tuple(map(float, p)), tuple(map(float, q)))
 
         def add(x: Body, y: Body, bound: float) -> None:
             nonlocal tick
@@ -655,8 +686,6 @@ class Scene:
         heap = [(x, 0, j, link, others[j], None) for j, x in enumerate(row)]
         tick = whole = len(heap)
         heapq.heapify(heap)
-        best = math.inf
-        found = None
         while heap:
             bound, level, _, a, b, hull = pop(heap)
             if bound >= best:
@@ -680,13 +709,25 @@ class Scene:
             if level == 2:
                 d, p, q = self._exact_cached(a, b, stats)
                 if d < best:
-                    best, found = d, (d, b, p, q)
+                    best, found = d, (d, a, b, p, q)
+                    if d == 0.0:
+                        break  # contact: nothing can be closer
                 continue
             pa, pb = a.children, b.children
             if hull is None:
-                # Overlapping hulls: near or in contact; one BVH query settles it faster than descending.
-                push(heap, (bound, 2, tick, a, b, None))
-                tick += 1
+                # Overlapping hulls: in contact or near. A collision query settles contact (and costs
+                # little when there is none); apart, the parts' hulls usually separate and certify
+                # for less than one BVH distance query of the whole pair.
+                if pa is None and pb is None:
+                    push(heap, (bound, 2, tick, a, b, None))
+                    tick += 1
+                    continue
+                pt = touching(a, b)
+                if pt is not None:
+                    stats["exact"] += 1
+                    best, found = 0.0, (0.0, a, b, pt, pt.copy())
+                    break
+                split(a, b, bound, pa is not None, pb is not None, 0)
                 continue
             norm, p, q = hull
             # Certify: both witnesses on their surfaces and the gap closed (see the module docstring).
@@ -695,7 +736,7 @@ class Scene:
             if ea <= SURFACE_TOL and eb <= SURFACE_TOL and norm + ea + eb - bound <= CERT_TOL:
                 stats["certified"] += 1
                 if norm < best:
-                    best, found = norm, (norm, b, p, q)
+                    best, found = norm, (norm, a, b, p, q)
                 continue
             # Split the side(s) whose witness is off the surface; an on-surface side's hull is
             # already right where it matters. d(A, B) = min over child pairs, each >= d(A, B) >= bound.
@@ -706,7 +747,9 @@ class Scene:
                 tick += 1
                 continue
             split(a, b, bound, sa, sb, 0)
-        d, b, p, q = found
+        d, a, b, p, q = found
+        if d == 0.0:
+            touched[link.slot] = (a, b)  # the next query asks these two parts first
         return PairResult(d, b.name, tuple(map(float, p)), tuple(map(float, q)))
 
     def _exact_cached(self, a: Body, b: Body, stats: dict):
@@ -755,7 +798,7 @@ class Scene:
         for a in own:
             best = None
             for b in others:
-                d, p, q = exact_pair(a, b)
+                d, p, q = reference_pair(a, b)
                 if best is None or d < best.distance:
                     best = PairResult(d, b.name, tuple(map(float, p)), tuple(map(float, q)))
             per_link[a.link] = best
