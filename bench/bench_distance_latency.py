@@ -168,13 +168,13 @@ def main() -> int:
     print(f"  both   {pct(both_rx)}")
     if not a.breakdown:
         return 0
-    print("where the time goes (medians): joints published -> report published (compute) | report -> closest published")
+    print("where the time goes, median / p99: joints published -> report published (its compute) | report -> closest published")
     for rid in got:
         keys_ = [c for c in cycles if (rid, c) in reports and c in pub_at[rid]]
-        w = np.median([reports[(rid, c)][0] - sent[c] for c in keys_]) / 1e6
-        comp = np.median([reports[(rid, c)][1] for c in keys_]) / 1e6
-        agg = np.median([pub_at[rid][c] - reports[(rid, c)][0] for c in keys_]) / 1e6
-        print(f"  {rid:6s} {w:.3f} ms ({comp:.3f} ms) | {agg:.3f} ms")
+        w = np.array([reports[(rid, c)][0] - sent[c] for c in keys_]) / 1e6
+        comp = np.array([reports[(rid, c)][1] for c in keys_]) / 1e6
+        agg = np.array([pub_at[rid][c] - reports[(rid, c)][0] for c in keys_]) / 1e6
+        print(f"  {rid:6s} " + " | ".join(f"{np.median(x):.3f} / {np.percentile(x, 99):.3f} ms" for x in (w, comp, agg)))
     return 0
 
 

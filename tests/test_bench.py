@@ -36,10 +36,19 @@ def test_engine_bench_on_the_panel_cell():
 
 
 def test_distance_latency_bench_answers_every_robot():
-    out = bench("bench/bench_distance_latency.py", "--seconds", "3", "--rate", "50", "--pin")
+    out = bench("bench/bench_distance_latency.py", "--seconds", "3", "--rate", "50", "--pin", "--cpu-latency-us", "0", "--breakdown")
     rows = {m.group(1): int(m.group(2)) for m in re.finditer(r"^\s+(ur5|ur10)\s+median .* \((\d+) of \d+ cycles answered", out, re.M)}
     assert set(rows) == {"ur5", "ur10"} and min(rows.values()) > 0, out
     assert re.search(rf"both\s+median {NUM}\s+p99 {NUM}", out), out
+    assert "pinned to CPUs" in out and "CPU wake-up latency <= 0 us" in out, out
+    # --breakdown: per robot, median / p99 of each hop
+    hop = r"[0-9]+\.[0-9]+ / [0-9]+\.[0-9]+ ms"
+    assert len(re.findall(rf"^\s+(?:ur5|ur10)\s+{hop} \| {hop} \| {hop}$", out, re.M)) == 2, out
+
+
+def test_distance_latency_bench_plain():
+    out = bench("bench/bench_distance_latency.py", "--seconds", "2", "--rate", "50")
+    assert re.search(rf"both\s+median {NUM}\s+p99 {NUM}", out) and "where the time goes" not in out, out
 
 
 def test_gateway_rtt_bench():
