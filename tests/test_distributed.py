@@ -157,6 +157,33 @@ def test_killing_a_worker_makes_its_robot_incomplete(spawn, router, zsession):
         w.close()
 
 
+def test_killing_the_only_worker_of_a_one_robot_cell_makes_it_incomplete(spawn, router, zsession):
+    """Nothing else reports in the panel cell: the aggregator notices the silence itself, within its deadline."""
+    cell = load_cell(PANEL)
+    w = Watch(zsession, cell)
+    try:
+        worker = spawn(["worker", PANEL, "--robot", "xarm7", "--connect", router], name="worker")
+        worker.wait_output("ready")
+        spawn(["aggregator", PANEL, "--deadline-ms", "100", "--connect", router], name="agg").wait_output("aggregator ready")
+        start_controller(spawn, router, PANEL)
+        # the clamp's pose comes from the simulator: complete cycles
+        w.wait(lambda: sum(c.complete for c in w.closest["xarm7"]) > 30, what="complete closest")
+        worker.kill9()
+        t_kill = time.monotonic()
+        n = len(w.closest["xarm7"])
+        w.wait(lambda: any(not c.complete for c in w.closest["xarm7"][n:]), timeout=5, what="incomplete after kill")
+        assert time.monotonic() - t_kill < 1.0
+        late = [c for c in w.closest["xarm7"][n:] if not c.complete]
+        last = max(c.cycle for c in w.closest["xarm7"][:n])
+        assert late[0].missing == ("0of1",) and late[0].distance == 0.0 and late[0].cycle > last
+        # once a deadline, not once a cycle: about 10 in a second at 100 ms
+        time.sleep(1.0)
+        late = [c for c in w.closest["xarm7"][n:] if not c.complete]
+        assert 5 <= len(late) <= 15 and [c.cycle for c in late] == sorted({c.cycle for c in late})
+    finally:
+        w.close()
+
+
 def test_dynamic_obstacle_moving_toward_the_robot(spawn, router, zsession):
     cell = load_cell(PANEL)
     w = Watch(zsession, cell, passthrough=False)  # no overrides: the gateway holds the arm still
