@@ -463,7 +463,8 @@ class Scene:
         self._part_src = np.array([self._index[b.src.name] for b in self._all])
         self._part_c = np.array([b.center for b in self._all])
         self._part_r = np.array([b.radius for b in self._all])
-        # query key -> (poses at that query, ({(slot, slot): proven lower bound}, {(slot, slot): split}))
+        # query key -> (poses at that query, whole-pair bounds, others' slots,
+        #               ({(slot, slot): proven lower bound}, {(slot, slot): split}, {link slot: touching parts}))
         self._memory: dict = {}
         self._geo: dict[tuple, tuple] = {}
         for r in cell.robots:
@@ -656,11 +657,13 @@ class Scene:
         found = None
         hint = touched_before.get(link.slot)
         if hint is not None and any(o is hint[1].src for o in others):
-            d, p, q = self._exact_cached(hint[0], hint[1], stats)
-            if d == 0.0:
+            # only a collision query: parts no longer touching go through the search below
+            pt = touching(hint[0], hint[1])
+            if pt is not None:
                 stats["touching"] += 1
                 touched[link.slot] = hint
-                return PairResult(0.0, hint[1].name, tuple(map(float, p)), tuple(map(float, q)))
+                pt = tuple(map(float, pt))
+                return PairResult(0.0, hint[1].name, pt, pt)
 
         def add(x: Body, y: Body, bound: float) -> None:
             nonlocal tick
