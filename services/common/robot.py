@@ -98,6 +98,12 @@ def _joint_factors(j: _Joint) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return M0, Mc, Ms
 
 
+def _joint_axis(j: _Joint, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(axis, origin) of a moving joint in the cell frame, from its child link's pose ``C``: the joint's
+    rotation (or slide) leaves its axis and origin where the joint frame has them."""
+    return C[:3, :3] @ j.axis, C[:3, 3]
+
+
 def _element_mesh(geom, filename_handler) -> trimesh.Trimesh | None:
     if geom.mesh is not None:
         path = filename_handler(geom.mesh.filename)
@@ -214,8 +220,7 @@ class RobotModel:
             v = float(q[j.index]) * j.multiplier + j.offset
             C = P @ (M0 + cos(v) * Mc + sin(v) * Ms) if j.kind == "revolute" else P @ (M0 + v * Ms)
             T[j.child] = C
-            # the joint's rotation (or slide) leaves its axis and its origin where the joint frame has them
-            axes.append((C[:3, :3] @ j.axis, C[:3, 3]))
+            axes.append(_joint_axis(j, C))
         if self.spec.tool:
             T[TOOL_LINK] = T[self.spec.tool.link] @ self.spec.tool.pose
         return T, axes
@@ -238,11 +243,7 @@ class RobotModel:
         for k in self._ancestors[link]:
             j = self._chain[k]
             rate = float(qd[j.index]) * j.multiplier
-            if axes is not None:
-                axis, origin = axes[k]
-            else:
-                C = T[j.child]
-                axis, origin = C[:3, :3] @ j.axis, C[:3, 3]
+            axis, origin = axes[k] if axes is not None else _joint_axis(j, T[j.child])
             ax, ay, az = float(axis[0]), float(axis[1]), float(axis[2])
             if j.kind == "revolute":
                 # rate * axis x (p - origin), written out: np.cross costs more than the rest of this call

@@ -17,7 +17,6 @@ import msgspec
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import TYPE_OF_KIND, Closest, DistanceReport, Override, encode, decode
-from services.common.cell import quat_matrix
 
 DIST_TOL = 1e-9
 FLOAT_TOL = 1e-9
@@ -81,7 +80,7 @@ def check(path: str) -> CheckResult:
 
 def _check_workers(cell, msgs, res: CheckResult) -> None:
     from services.common.engine import Scene
-    from services.worker.core import ZERO, Worker, _Pose
+    from services.worker.core import Worker, _Pose
 
     joints = {(m.robot, m.cycle): m for _, k, _, m in msgs if k.kind == "joints"}
     poses = {(m.obstacle, m.stamp_ns): m for _, k, _, m in msgs if k.kind == "obstacle_pose"}
@@ -100,7 +99,7 @@ def _check_workers(cell, msgs, res: CheckResult) -> None:
             res.skipped["distance reports"] += 1
             continue
         w.state.joints = dict(js)
-        w.state.poses = {o: _Pose(p.stamp_ns, quat_matrix(p.position, p.orientation), tuple(p.velocity or ZERO)) for o, p in ps.items()}
+        w.state.poses = {o: _Pose.of(p) for o, p in ps.items()}
         w.state.last_cycle = rep.cycle - rep.skipped - 1
         got = w.compute()
         _same_report(topic, rep, got)

@@ -33,6 +33,11 @@ class _Pose:
     T: np.ndarray
     velocity: tuple[float, float, float] = ZERO  # as published (zero when the source gives none)
 
+    @classmethod
+    def of(cls, msg: ObstaclePose) -> "_Pose":
+        """Raises ValueError for an orientation that is not a rotation."""
+        return cls(msg.stamp_ns, quat_matrix(msg.position, msg.orientation), tuple(msg.velocity) if msg.velocity is not None else ZERO)
+
 
 @dataclass
 class WorkerState:
@@ -88,10 +93,9 @@ class Worker:
         if old is not None and msg.stamp_ns < old.stamp_ns:
             return self._refuse(f"pose of {msg.obstacle}: stamp older than the last one")
         try:
-            T = quat_matrix(msg.position, msg.orientation)
+            self.state.poses[msg.obstacle] = _Pose.of(msg)
         except ValueError as exc:
             return self._refuse(f"pose of {msg.obstacle}: {exc}")
-        self.state.poses[msg.obstacle] = _Pose(msg.stamp_ns, T, tuple(msg.velocity) if msg.velocity is not None else ZERO)
         return None
 
     def _refuse(self, why: str) -> str:
