@@ -58,6 +58,14 @@ class Watch:
             time.sleep(0.05)
         raise AssertionError(f"timed out waiting for {what}")
 
+    def kill_until_incomplete(self, proc, robot, timeout=5.0) -> tuple[int, float]:
+        """SIGKILL ``proc``, wait for an incomplete Closest of ``robot``: (how many it had before, seconds it took)."""
+        proc.kill9()
+        t_kill = time.monotonic()
+        n = len(self.closest[robot])
+        self.wait(lambda: any(not c.complete for c in self.closest[robot][n:]), timeout=timeout, what="incomplete after kill")
+        return n, time.monotonic() - t_kill
+
     def close(self):
         for s in self.subs:
             s.undeclare()
@@ -143,13 +151,10 @@ def test_killing_a_worker_makes_its_robot_incomplete(spawn, router, zsession):
         spawn(["aggregator", TWO_ARM, "--connect", router], name="agg").wait_output("aggregator ready")
         start_controller(spawn, router, TWO_ARM)
         w.wait(lambda: sum(c.complete for c in w.closest["ur5"]) > 50, what="complete closest")
-        w5.kill9()
-        t_kill = time.monotonic()
-        n = len(w.closest["ur5"])
-        w.wait(lambda: any(not c.complete for c in w.closest["ur5"][n:]), timeout=5, what="incomplete after kill")
+        n, took = w.kill_until_incomplete(w5, "ur5")
         late = [c for c in w.closest["ur5"][n:] if not c.complete]
         assert late[0].missing == ("0of1",) and late[0].distance == 0.0
-        assert time.monotonic() - t_kill < 2.0
+        assert took < 2.0
         # ur10 is still served
         m = len(w.closest["ur10"])
         w.wait(lambda: sum(c.complete for c in w.closest["ur10"][m:]) > 20, what="ur10 still complete")
@@ -168,11 +173,8 @@ def test_killing_the_only_worker_of_a_one_robot_cell_makes_it_incomplete(spawn, 
         start_controller(spawn, router, PANEL)
         # the clamp's pose comes from the simulator: complete cycles
         w.wait(lambda: sum(c.complete for c in w.closest["xarm7"]) > 30, what="complete closest")
-        worker.kill9()
-        t_kill = time.monotonic()
-        n = len(w.closest["xarm7"])
-        w.wait(lambda: any(not c.complete for c in w.closest["xarm7"][n:]), timeout=5, what="incomplete after kill")
-        assert time.monotonic() - t_kill < 1.0
+        n, took = w.kill_until_incomplete(worker, "xarm7")
+        assert took < 1.0
         late = [c for c in w.closest["xarm7"][n:] if not c.complete]
         last = max(c.cycle for c in w.closest["xarm7"][:n])
         assert late[0].missing == ("0of1",) and late[0].distance == 0.0 and late[0].cycle > last
