@@ -88,6 +88,17 @@ def start_controller(spawn, router, cell_path, *extra):
     spawn(["gateway", cell_path, "--controller", f"127.0.0.1:{port}", "--connect", router], name="gateway").wait_output("gateway connected")
 
 
+def start_pipeline(spawn, router, cell_path, robots, aggregator=(), controller=()) -> dict:
+    """One worker per robot, the aggregator, then the simulated controller and its gateway; the workers by robot."""
+    workers = {}
+    for rid in robots:
+        workers[rid] = spawn(["worker", cell_path, "--robot", rid, "--connect", router], name=f"worker-{rid}")
+        workers[rid].wait_output("ready")
+    spawn(["aggregator", cell_path, *aggregator, "--connect", router], name="agg").wait_output("aggregator ready")
+    start_controller(spawn, router, cell_path, *controller)
+    return workers
+
+
 def test_workers_and_shards_give_the_engine_answer(spawn, router, zsession, tmp_path):
     path = cell_copy(tmp_path, TWO_ARM, sharding={"ur10": 2})
     cell = load_cell(path)
@@ -145,11 +156,7 @@ def test_killing_a_worker_makes_its_robot_incomplete(spawn, router, zsession):
     cell = load_cell(TWO_ARM)
     w = Watch(zsession, cell)
     try:
-        w5 = spawn(["worker", TWO_ARM, "--robot", "ur5", "--connect", router], name="w5")
-        w5.wait_output("ready")
-        spawn(["worker", TWO_ARM, "--robot", "ur10", "--connect", router], name="w10").wait_output("ready")
-        spawn(["aggregator", TWO_ARM, "--connect", router], name="agg").wait_output("aggregator ready")
-        start_controller(spawn, router, TWO_ARM)
+        w5 = start_pipeline(spawn, router, TWO_ARM, ("ur5", "ur10"))["ur5"]
         w.wait(lambda: sum(c.complete for c in w.closest["ur5"]) > 50, what="complete closest")
         n, took = w.kill_until_incomplete(w5, "ur5")
         late = [c for c in w.closest["ur5"][n:] if not c.complete]
@@ -167,10 +174,7 @@ def test_killing_the_only_worker_of_a_one_robot_cell_makes_it_incomplete(spawn, 
     cell = load_cell(PANEL)
     w = Watch(zsession, cell)
     try:
-        worker = spawn(["worker", PANEL, "--robot", "xarm7", "--connect", router], name="worker")
-        worker.wait_output("ready")
-        spawn(["aggregator", PANEL, "--deadline-ms", "100", "--connect", router], name="agg").wait_output("aggregator ready")
-        start_controller(spawn, router, PANEL)
+        worker = start_pipeline(spawn, router, PANEL, ("xarm7",), aggregator=("--deadline-ms", "100"))["xarm7"]
         # the clamp's pose comes from the simulator: complete cycles
         w.wait(lambda: sum(c.complete for c in w.closest["xarm7"]) > 30, what="complete closest")
         n, took = w.kill_until_incomplete(worker, "xarm7")
@@ -191,9 +195,7 @@ def test_dynamic_obstacle_moving_toward_the_robot(spawn, router, zsession):
     w = Watch(zsession, cell, passthrough=False)  # no overrides: the gateway holds the arm still
     pub = zsession.declare_publisher(keys.obstacle_pose(cell.name, "clamp"))
     try:
-        spawn(["worker", PANEL, "--robot", "xarm7", "--connect", router], name="worker").wait_output("ready")
-        spawn(["aggregator", PANEL, "--connect", router], name="agg").wait_output("aggregator ready")
-        start_controller(spawn, router, PANEL, "--no-obstacles")
+        start_pipeline(spawn, router, PANEL, ("xarm7",), controller=("--no-obstacles",))
         w.wait(lambda: len(w.closest["xarm7"]) > 20, what="closest")
         # without a pose the clamp is unknown: incomplete
         assert not w.closest["xarm7"][-1].complete and "unknown:obstacle:clamp" in w.closest["xarm7"][-1].missing
