@@ -44,9 +44,8 @@ def run(args) -> int:
     stop.wait()
     from services.common.zenoh_io import shutdown_watchdog
 
-    watchdog = shutdown_watchdog("router")
-    if queryable is not None:
-        queryable.undeclare()
-    session.close()
-    watchdog.cancel()
+    with shutdown_watchdog("router"):
+        if queryable is not None:
+            queryable.undeclare()
+        session.close()
     return 0

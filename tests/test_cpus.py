@@ -57,12 +57,12 @@ def test_shutdown_watchdog_ends_a_stuck_teardown_and_a_finished_one_is_left_alon
     from conftest import ROOT
 
     stuck = ("from services.common.zenoh_io import shutdown_watchdog\nimport time\n"
-             "shutdown_watchdog('svc', 0.5)\ntime.sleep(30)\nprint('not reached')\n")
+             "with shutdown_watchdog('svc', 0.5):\n    time.sleep(30)\n    print('not reached')\n")
     out = subprocess.run([sys.executable, "-c", stuck], cwd=ROOT, capture_output=True, text=True, timeout=20)
     assert out.returncode == 0 and "not reached" not in out.stdout
     assert "svc: Zenoh teardown still running after 0.5 s" in out.stderr
     done = ("from services.common.zenoh_io import shutdown_watchdog\nimport time\n"
-            "w = shutdown_watchdog('svc', 0.5)\nw.cancel()\ntime.sleep(1.0)\nprint('finished')\n")
+            "with shutdown_watchdog('svc', 0.5):\n    pass\ntime.sleep(1.0)\nprint('finished')\n")
     out = subprocess.run([sys.executable, "-c", done], cwd=ROOT, capture_output=True, text=True, timeout=20)
     assert out.returncode == 0 and "finished" in out.stdout and "teardown" not in out.stderr
 

@@ -88,11 +88,10 @@ def run(args) -> int:
     finally:
         from services.common.zenoh_io import shutdown_watchdog
 
-        watchdog = shutdown_watchdog("aggregator")
-        inbox.close()
-        out.close()
-        token.undeclare()
-        session.close()
-        watchdog.cancel()
+        with shutdown_watchdog("aggregator"):
+            inbox.close()
+            out.close()
+            token.undeclare()
+            session.close()
     print(f"aggregator: {published} closest published ({incomplete} incomplete), {agg.rejected} inputs refused", flush=True)
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import socket
@@ -163,12 +164,12 @@ def liveliness_token(session, key: str):
 SHUTDOWN_S = 8.0  # below the launcher's stop timeout (10 s)
 
 
+@contextlib.contextmanager
 def shutdown_watchdog(name: str, seconds: float = SHUTDOWN_S):
-    """Bound the Zenoh teardown that follows: still running after ``seconds``, the process says so and exits 0.
+    """Bound the Zenoh teardown run inside: still running after ``seconds``, the process says so and exits 0.
 
     Undeclaring and closing can block while Zenoh keeps retrying peers that go away at the same
     moment (every service of a cell stopped together); the service's own work is done by then.
-    Returns the timer: cancel it once the teardown is done.
     """
     import threading
 
@@ -180,4 +181,7 @@ def shutdown_watchdog(name: str, seconds: float = SHUTDOWN_S):
     t = threading.Timer(seconds, fire)
     t.daemon = True
     t.start()
-    return t
+    try:
+        yield
+    finally:
+        t.cancel()

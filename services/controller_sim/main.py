@@ -121,13 +121,12 @@ def run(args: argparse.Namespace) -> int:
     finally:
         from services.common.zenoh_io import shutdown_watchdog
 
-        watchdog = shutdown_watchdog("sim")
-        server.close()
-        try:
-            token.undeclare()
-        except Exception:
-            pass
-        out.close()
-        session.close()
-        watchdog.cancel()
+        with shutdown_watchdog("sim"):
+            server.close()
+            try:
+                token.undeclare()
+            except Exception:
+                pass
+            out.close()
+            session.close()
     return 0

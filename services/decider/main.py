@@ -147,18 +147,17 @@ def run(args: argparse.Namespace) -> int:
     finally:
         from services.common.zenoh_io import shutdown_watchdog
 
-        watchdog = shutdown_watchdog("decider")
-        if rejected:
-            _err("decider: rejected " + ", ".join(f"{n} {kind}" for kind, n in sorted(rejected.items())))
-        inbox.close()
-        for thing in (token,):
-            try:
-                thing.undeclare()
-            except Exception:
-                pass
-        out.close()
-        session.close()
-        watchdog.cancel()
+        with shutdown_watchdog("decider"):
+            if rejected:
+                _err("decider: rejected " + ", ".join(f"{n} {kind}" for kind, n in sorted(rejected.items())))
+            inbox.close()
+            for thing in (token,):
+                try:
+                    thing.undeclare()
+                except Exception:
+                    pass
+            out.close()
+            session.close()
     return 0
 
 
@@ -198,10 +197,9 @@ def _run_off(args, cell) -> int:
     finally:
         from services.common.zenoh_io import shutdown_watchdog
 
-        watchdog = shutdown_watchdog("decider")
-        inbox.close()
-        token.undeclare()
-        out.close()
-        session.close()
-        watchdog.cancel()
+        with shutdown_watchdog("decider"):
+            inbox.close()
+            token.undeclare()
+            out.close()
+            session.close()
     return 0

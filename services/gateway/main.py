@@ -344,15 +344,14 @@ def run(args: argparse.Namespace) -> int:
     finally:
         from services.common.zenoh_io import shutdown_watchdog
 
-        watchdog = shutdown_watchdog("gateway")
-        link.close()
-        _log(f"gateway stopped: {core.summary()}")
-        try:
-            token.undeclare()
-            sub.undeclare()
-        except Exception:
-            pass
-        out.close()
-        session.close()
-        watchdog.cancel()
+        with shutdown_watchdog("gateway"):
+            link.close()
+            _log(f"gateway stopped: {core.summary()}")
+            try:
+                token.undeclare()
+                sub.undeclare()
+            except Exception:
+                pass
+            out.close()
+            session.close()
     return 0

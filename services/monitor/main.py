@@ -140,12 +140,11 @@ def run(args: argparse.Namespace) -> int:
     finally:
         from services.common.zenoh_io import shutdown_watchdog
 
-        watchdog = shutdown_watchdog("monitor")
-        for entity in (live, sub):
-            try:
-                entity.undeclare()
-            except Exception:
-                pass
-        session.close()
-        watchdog.cancel()
+        with shutdown_watchdog("monitor"):
+            for entity in (live, sub):
+                try:
+                    entity.undeclare()
+                except Exception:
+                    pass
+            session.close()
     return 0

@@ -169,7 +169,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"recorder: {tw.summary_line()} in {secs:.1f} s -> {out_path}", flush=True)
     from services.common.zenoh_io import shutdown_watchdog
 
-    watchdog = shutdown_watchdog("recorder")  # the file is complete: only the Zenoh teardown is left
-    session.close()
-    watchdog.cancel()
+    with shutdown_watchdog("recorder"):  # the file is complete: only the Zenoh teardown is left
+        session.close()
     return 1 if failure is not None else 0

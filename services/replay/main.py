@@ -151,14 +151,13 @@ def run(args: argparse.Namespace) -> int:
             time.sleep(LINGER_S)
         from services.common.zenoh_io import shutdown_watchdog
 
-        watchdog = shutdown_watchdog("replay")
-        for p in [*pubs.values(), *tokens]:
-            try:
-                p.undeclare()
-            except Exception:
-                pass
-        session.close()
-        watchdog.cancel()
+        with shutdown_watchdog("replay"):
+            for p in [*pubs.values(), *tokens]:
+                try:
+                    p.undeclare()
+                except Exception:
+                    pass
+            session.close()
     how = " (stopped)" if stop else ""
     print(f"replay: {tally.sent} messages in {time.monotonic() - started:.2f} s, recorded span {tally.span_s:.2f} s, "
           f"{tally.left_out} left out{how}", flush=True)

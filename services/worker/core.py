@@ -160,10 +160,9 @@ class Worker:
         skipped = 0 if self.state.last_cycle < 0 else max(cycle - self.state.last_cycle - 1, 0)
         self.state.last_cycle = cycle
         if res is None:
-            zero = ZERO
             return DistanceReport(
                 cell=self.cell.name, robot=self.robot, shard=self.shard, cycle=cycle, stamp_ns=stamp, distance=0.0,
-                link=self.links[0], other="unknown", point=zero, other_point=zero, point_velocity=zero, other_velocity=zero,
+                link=self.links[0], other="unknown", point=ZERO, other_point=ZERO, point_velocity=ZERO, other_velocity=ZERO,
                 links={ln: LinkDistance(0.0, "unknown") for ln in self.links},
                 compute_ns=max(int(timer() - t0), 0), skipped=skipped, unknown=tuple(unknown) or ("everything",),
                 inputs=inputs, poses=poses,

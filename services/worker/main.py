@@ -98,12 +98,11 @@ def run(args) -> int:
     finally:
         from services.common.zenoh_io import shutdown_watchdog
 
-        watchdog = shutdown_watchdog("worker")
-        inbox.close()
-        out.close()
-        token.undeclare()
-        session.close()
-        watchdog.cancel()
+        with shutdown_watchdog("worker"):
+            inbox.close()
+            out.close()
+            token.undeclare()
+            session.close()
     timing = ""
     if held:
         import numpy as np
