@@ -23,8 +23,8 @@ child pair starts from the parent's bound (a child pair is at least as far as it
 pair). Leaves that still fail get the exact BVH distance. The exhaustive reference keeps
 the whole meshes.
 
-Forward kinematics is a precomputed product of per-joint matrices (cos/sin-weighted), checked
-at start-up against RobotModel.fk; unchanged joint values (bit-identical) keep their poses.
+Poses come from RobotModel.poses, the one definition of every body's frame (meshes in their
+body frames, the tool at flange @ tool.pose); unchanged joint values (bit-identical) keep their poses.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ import trimesh
 
 from services.common import meshes as meshlib
 from services.common.cell import Cell, ObstacleSpec
-from services.common.robot import TOOL_LINK, RobotModel
+from services.common.robot import RobotModel
 
 CERT_TOL = 5e-10  # m: certified hull values are within this of the BVH distance
 SURFACE_TOL = 1e-10  # m: a hull witness point this close to the mesh is on its surface
@@ -374,54 +374,6 @@ def _segment_triangle(p0, p1, tri):
     return (p0[0] + t * d[0], p0[1] + t * d[1], p0[2] + t * d[2])
 
 
-def _fast_fk(model: RobotModel):
-    """FK as products of the model's per-joint factors: child = parent @ (M0 + cos*Mc + sin*Ms), without its checks.
-
-    Returns a function q -> {link: 4x4} for every link of the model, or None when the model
-    does not have the expected structure or disagrees with RobotModel.fk (then that is used).
-    """
-    try:
-        steps = []
-        for j, (M0, Mc, Ms) in zip(model._chain, model._factors):
-            if j.kind not in ("revolute", "prismatic", "fixed"):
-                return None
-            steps.append((j.parent, j.child, j.kind, j.index, float(j.multiplier), float(j.offset), M0, Mc, Ms))
-        root, base = model.root, np.asarray(model.spec.base, dtype=float)
-        tool = model.spec.tool
-        tool_link, tool_pose = (tool.link, np.asarray(tool.pose, dtype=float)) if tool else (None, None)
-        links = tuple(model.links)
-    except Exception:
-        return None
-    cos, sin = math.cos, math.sin
-
-    def fk(q) -> dict[str, np.ndarray]:
-        T = {root: base}
-        for parent, child, kind, idx, mult, off, M0, Mc, Ms in steps:
-            P = T[parent]
-            if kind == "fixed":
-                T[child] = P @ M0
-            elif kind == "revolute":
-                v = q[idx] * mult + off
-                T[child] = P @ (M0 + cos(v) * Mc + sin(v) * Ms)
-            else:
-                T[child] = P @ (M0 + (q[idx] * mult + off) * Ms)
-        if tool_link is not None:
-            T[TOOL_LINK] = T[tool_link] @ tool_pose
-        return T
-
-    rng = np.random.default_rng(0)
-    n = len(model.joint_names)
-    try:
-        for _ in range(8):
-            q = tuple(float(x) for x in rng.uniform(-3.2, 3.2, n))
-            ref, got = model.fk(np.array(q)), fk(q)
-            if any(np.max(np.abs(ref[ln] - got[ln])) > 1e-12 for ln in links):
-                return None
-    except Exception:
-        return None
-    return fk
-
-
 class Scene:
     """Every body of a cell with its current pose; queries one robot's links against all other bodies."""
 
@@ -437,7 +389,6 @@ class Scene:
             m = self.models[r.id]
             for ln, mesh in m.link_meshes().items():
                 self._add(f"{r.id}:{ln}", r.id, ln, mesh)
-        self._fk = {r.id: _fast_fk(self.models[r.id]) for r in cell.robots}
         self._q: dict[str, tuple] = {}
         self._poses: dict[str, dict[str, np.ndarray]] = {}
         self._link_bodies = {r.id: [(self.whole[f"{r.id}:{ln}"]) for ln in self.models[r.id].links] for r in cell.robots}
@@ -485,24 +436,17 @@ class Scene:
         return [f"{rid}:{ln}" for ln in self.models[rid].links]
 
     def set_robot(self, rid: str, q) -> None:
-        fk = self._fk.get(rid)
         m = self.models[rid]
         try:
             qt = tuple(map(float, q))
         except (TypeError, ValueError):
             qt = None
-        self._gen += 1  # (undone below when the joints are bit-identical to the last ones)
-        if fk is None or qt is None or len(qt) != len(m.joint_names) or not all(map(math.isfinite, qt)):
-            T = m.fk(q)  # the model's own checks raise on a malformed q
-            for ln in m.links:
-                self.whole[f"{rid}:{ln}"].set_pose(T[ln])
-            self._q.pop(rid, None)
-            self._poses[rid] = T
-            return
+        if qt is None or len(qt) != len(m.joint_names) or not all(map(math.isfinite, qt)):
+            m.fk(q)  # the model's own checks raise on a malformed q
         if self._q.get(rid) == qt:
-            self._gen -= 1
-            return  # the same joint values give the same poses
-        T = fk(qt)
+            return  # the same joint values give the same poses: keep the cached answers
+        self._gen += 1
+        T = m.poses(qt)
         for b in self._link_bodies[rid]:
             b.set_pose(T[b.link])
         self._q[rid] = qt

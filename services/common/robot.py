@@ -172,7 +172,7 @@ class RobotModel:
         return out
 
     def link_meshes(self) -> dict[str, trimesh.Trimesh]:
-        """Each geometry link's elements merged into one mesh in the link frame; the tool in the flange frame."""
+        """Each geometry link's elements (each in its ``origin`` frame) merged into one mesh in the link frame; the tool's in the tool frame."""
         if self._meshes is None:
             u = _load_urdf(self.spec.urdf)
             out = {}
@@ -190,9 +190,8 @@ class RobotModel:
                 if parts:
                     out[ln] = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
             if self.spec.tool:
-                tm = trimesh.load(self.spec.tool.mesh, force="mesh")
-                tm.apply_transform(self.spec.tool.pose)
-                out[TOOL_LINK] = tm
+                # in the tool frame: poses() puts the tool frame at flange @ tool.pose
+                out[TOOL_LINK] = trimesh.load(self.spec.tool.mesh, force="mesh")
             self._meshes = out
             self.links = tuple(ln for ln in self.links if ln in out)
         return self._meshes
@@ -205,29 +204,37 @@ class RobotModel:
             raise ValueError(f"robot {self.id}: joint values must be finite, got {q.tolist()}")
         return q
 
-    def frames(self, q) -> tuple[dict[str, np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
-        """(link2cell for every link and the tool, per chain joint its (axis, origin) in the cell frame)."""
-        q = self._check(q)
+    def poses(self, q) -> dict[str, np.ndarray]:
+        """link2cell 4x4 of every link and the tool at joints ``q`` (a sequence of floats), unchecked.
+
+        The one definition of where a robot's bodies are: a link's pose is its parent's times its
+        joint's origin and motion, the tool's is its flange link's times ``tool.pose`` (tool2flange),
+        and each body's mesh (``link_meshes``) is given in that body's own frame.
+        """
         T = {self.root: self.spec.base}
-        axes = []
         cos, sin = math.cos, math.sin
         for j, (M0, Mc, Ms) in zip(self._chain, self._factors):
             P = T[j.parent]
             if j.kind == "fixed":
                 T[j.child] = P @ M0
-                axes.append((None, None))
-                continue
-            v = float(q[j.index]) * j.multiplier + j.offset
-            C = P @ (M0 + cos(v) * Mc + sin(v) * Ms) if j.kind == "revolute" else P @ (M0 + v * Ms)
-            T[j.child] = C
-            axes.append(_joint_axis(j, C))
+            elif j.kind == "revolute":
+                v = q[j.index] * j.multiplier + j.offset
+                T[j.child] = P @ (M0 + cos(v) * Mc + sin(v) * Ms)
+            else:
+                T[j.child] = P @ (M0 + (q[j.index] * j.multiplier + j.offset) * Ms)
         if self.spec.tool:
             T[TOOL_LINK] = T[self.spec.tool.link] @ self.spec.tool.pose
+        return T
+
+    def frames(self, q) -> tuple[dict[str, np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
+        """(link2cell for every link and the tool, per chain joint its (axis, origin) in the cell frame)."""
+        T = self.fk(q)
+        axes = [(None, None) if j.kind == "fixed" else _joint_axis(j, T[j.child]) for j in self._chain]
         return T, axes
 
     def fk(self, q) -> dict[str, np.ndarray]:
-        """link2cell 4x4 of every link (and the tool) at joints q."""
-        return self.frames(q)[0]
+        """link2cell 4x4 of every link (and the tool) at joints q, checked (finite, one value per joint)."""
+        return self.poses(tuple(float(x) for x in self._check(q)))
 
     def point_velocity(self, q, qd, link: str, point, frames=None) -> np.ndarray:
         """Velocity in the cell frame of a point fixed to ``link`` (given in the cell frame) at joints q, qd.
