@@ -38,26 +38,14 @@ import numpy as np
 import trimesh
 
 from services.common import meshes as meshlib
-from services.common.cell import Cell, ObstacleSpec
+from services.common.bodies import obstacle_body, obstacle_mesh, robot_body
+from services.common.cell import Cell
 from services.common.robot import RobotModel
 
 CERT_TOL = 5e-10  # m: certified hull values are within this of the BVH distance
 SURFACE_TOL = 1e-10  # m: a hull witness point this close to the mesh is on its surface
 _EYE3 = np.eye(3)
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
-
-
-def obstacle_mesh(o: ObstacleSpec) -> trimesh.Trimesh:
-    if o.shape == "box":
-        return meshlib.box(o.size)
-    if o.shape == "cylinder":
-        return meshlib.cylinder(o.size[0], o.size[1])
-    if o.shape == "sphere":
-        return meshlib.sphere(o.size[0])
-    m = trimesh.load(o.mesh, force="mesh")
-    if o.size and o.size[0] != 1.0:
-        m.apply_scale(o.size[0])
-    return m
 
 
 MOTION_REFRESH = 0.02  # m: a body moved further than this since the last query also gets fresh sphere bounds
@@ -388,12 +376,12 @@ class Scene:
         for r in cell.robots:
             m = self.models[r.id]
             for ln, mesh in m.link_meshes().items():
-                self._add(f"{r.id}:{ln}", r.id, ln, mesh)
+                self._add(robot_body(r.id, ln), r.id, ln, mesh)
         self._q: dict[str, tuple] = {}
         self._poses: dict[str, dict[str, np.ndarray]] = {}
         self._link_bodies = {r.id: [(self.whole[f"{r.id}:{ln}"]) for ln in self.models[r.id].links] for r in cell.robots}
         for o in cell.obstacles:
-            self._add(f"obstacle:{o.id}", None, o.id, obstacle_mesh(o))
+            self._add(obstacle_body(o.id), None, o.id, obstacle_mesh(o))
             self.set_obstacle(o.id, o.pose)
         self.enabled = {name: True for name in self.whole}
         # One pose array for all whole bodies (their _R/_t become views of its rows) and their
