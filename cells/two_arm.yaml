@@ -14,6 +14,10 @@ robots:
       link: wrist_3_link
       pose: {xyz: [0.0, 0.0823, 0.0], rpy: [-1.5707963267948966, 0.0, 0.0]}
     braking: {decel: 3.0, jerk: 30.0}
+    # Own-link pairs that cannot meet (never within 1 cm in 1,500 random configurations, the way
+    # MoveIt's setup assistant finds "never in collision"): left out of self-collision.
+    self_collision:
+      allowed: [[wrist_1_link, wrist_3_link], [wrist_1_link, ee_link], [wrist_2_link, ee_link], [wrist_1_link, tool], [wrist_2_link, tool]]
     program:
       loop: false
       waypoints:
@@ -31,6 +35,10 @@ robots:
       link: wrist_3_link
       pose: {xyz: [0.0, 0.0922, 0.0], rpy: [-1.5707963267948966, 0.0, 0.0]}
     braking: {decel: 2.5, jerk: 25.0}
+    # Own-link pairs that cannot meet (never within 1 cm in 1,500 random configurations, the way
+    # MoveIt's setup assistant finds "never in collision"): left out of self-collision.
+    self_collision:
+      allowed: [[base_link, upper_arm_link], [wrist_1_link, wrist_3_link], [wrist_1_link, ee_link], [wrist_2_link, ee_link], [wrist_1_link, tool], [wrist_2_link, tool]]
     program:
       loop: false
       waypoints:

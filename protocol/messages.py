@@ -14,7 +14,10 @@ from protocol.errors import ProtocolError
 #       ControllerCommand, Resume, SimTruth).
 #   2 - DistanceReport carries the velocities of its two witness points (the worker has the
 #       joints it measured with), so the aggregator needs no joint states.
-SCHEMA_VERSION = 2
+#   3 - self-collision: DistanceReport and Closest carry the robot's closest pair of its own links
+#       (``self_pair``, None when every own pair is beyond the engine's self horizon); Override
+#       names the pair it acted on (``cause``).
+SCHEMA_VERSION = 3
 
 # The same name is used as the Zenoh encoding and the MCAP message encoding.
 ENCODING = "json"
@@ -60,6 +63,19 @@ class LinkDistance(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     other: str
 
 
+class SelfPair(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """The closest pair of a robot's own links (self-collision), with both witness points' velocities."""
+
+    distance: Distance
+    link: str
+    other: str  # "<robot>:<link>", the same robot
+    point: Vec3
+    other_point: Vec3
+    point_velocity: Vec3
+    other_velocity: Vec3
+    approach_speed: float = 0.0  # m/s, positive when the two points close in (set by the aggregator)
+
+
 class DistanceReport(Message, frozen=True, kw_only=True):
     """A worker's minimum distance for its shard of a robot's links at one cycle."""
 
@@ -83,6 +99,7 @@ class DistanceReport(Message, frozen=True, kw_only=True):
     unknown: tuple[str, ...] = ()  # robots/obstacles with no recent data: the report is not safe
     inputs: dict[str, int] = {}  # robot -> cycle of the joints used (another robot's may lag ours)
     poses: dict[str, int] = {}  # dynamic obstacle -> stamp_ns of the pose used
+    self_pair: SelfPair | None = None  # own links within the self horizon, closest first
 
 
 class Closest(Message, frozen=True, kw_only=True):
@@ -104,6 +121,7 @@ class Closest(Message, frozen=True, kw_only=True):
     link_jerk: float
     complete: bool
     missing: tuple[str, ...] = ()
+    self_pair: SelfPair | None = None
 
 
 class Override(Message, frozen=True, kw_only=True):
@@ -121,6 +139,7 @@ class Override(Message, frozen=True, kw_only=True):
     d_max: Distance
     approaching: bool
     reason: str  # clear | warning | hold | receding | incomplete | stale | deadline | command
+    cause: str = ""  # the object of the pair acted on ("obstacle:<id>", "<robot>:<link>"), "" when none
 
 
 class ControllerCommand(Message, frozen=True, kw_only=True):

@@ -6,7 +6,7 @@ import trimesh
 
 from conftest import PANEL, TWO_ARM
 from services.common.cell import load_cell, quat_matrix
-from services.common.engine import Scene, exact_pair, reference_pair
+from services.common.engine import Scene, exact_pair, reference_min, reference_pair
 
 TOL = 1e-9
 
@@ -46,13 +46,20 @@ def world_mesh(scene, name):
 
 
 def assert_witnesses(scene, rid, res):
-    """Witness points lie on the two surfaces and are `distance` apart."""
+    """Witness points lie on the two surfaces and are `distance` apart; in contact, one point on or inside both
+    (inside one of a closed mesh's shells, by trimesh's signed distance to that shell: link meshes are often
+    several overlapping shells, where a parity or nearest-surface test of the whole mesh is wrong)."""
     p, q = np.array(res.point), np.array(res.other_point)
     if res.distance > 0:
         assert abs(np.linalg.norm(p - q) - res.distance) <= 1e-9
     for name, pt in ((f"{rid}:{res.link}", p), (res.other, q)):
-        _, dist, _ = trimesh.proximity.closest_point(world_mesh(scene, name), [pt])
-        assert dist[0] <= 1e-7, (name, dist[0])
+        m = world_mesh(scene, name)
+        _, dist, _ = trimesh.proximity.closest_point(m, [pt])
+        if res.distance == 0.0 and dist[0] > 1e-7:
+            shells = [c for c in m.split(only_watertight=True)]
+            assert any(trimesh.proximity.signed_distance(c, [pt])[0] > 0.0 for c in shells), (name, dist[0])
+        else:
+            assert dist[0] <= 1e-7, (name, dist[0])
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -89,7 +96,7 @@ def test_per_link_other_is_an_argmin(two_arm):
         got, _ = assert_equal_to_exhaustive(two_arm, "ur5")
         for ln, g in got.links.items():
             # the named object is at exactly the reported distance (ties may name either)
-            d, _, _ = exact_pair(two_arm.whole[f"ur5:{ln}"], two_arm.whole[g.other])
+            d = reference_min(two_arm.whole[f"ur5:{ln}"], [two_arm.whole[g.other]]).distance
             assert abs(d - g.distance) <= TOL
 
 

@@ -51,7 +51,7 @@ def test_distance_json_shape_and_values():
     d = json.loads(out.stdout)
     assert set(d) == {"robots"} and set(d["robots"]) == {"ur5", "ur10"}
     r = d["robots"]["ur5"]
-    assert set(r) == {"distance", "link", "other", "point", "other_point", "links"}
+    assert set(r) == {"distance", "link", "other", "point", "other_point", "links", "self"}
     assert len(r["point"]) == 3 and len(r["other_point"]) == 3
     assert all(set(v) == {"distance", "other"} for v in r["links"].values())
     assert r["distance"] == min(v["distance"] for v in r["links"].values())

@@ -12,9 +12,10 @@ import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
+import msgspec
 import numpy as np
 
-from protocol.messages import Closest, DistanceReport
+from protocol.messages import Closest, DistanceReport, SelfPair
 from services.common.cell import Cell
 from services.worker.core import shard_name
 
@@ -140,9 +141,7 @@ class Aggregator:
             n = np.array(r.last_normal)  # in contact the separation direction is last cycle's
         else:
             n = None
-        rel = vp - vq
-        # Positive when the two points close in; unknown direction at contact: the full relative speed.
-        approach = float(rel @ n) if n is not None else float(np.linalg.norm(rel))
+        approach = closing_speed(vp, vq, n)
         speed = float(np.linalg.norm(vp))
         accel = jerk = 0.0
         if r.last_stamp_ns is not None and stamp > r.last_stamp_ns and r.last_speed is not None:
@@ -154,8 +153,28 @@ class Aggregator:
             cell=self.cell.name, robot=rid, cycle=cycle, stamp_ns=stamp, distance=best.distance, link=best.link,
             other=best.other, point=best.point, other_point=best.other_point, point_velocity=_t(vp),
             other_velocity=_t(vq), approach_speed=approach, link_speed=speed, link_accel=accel if math.isfinite(accel) else 0.0,
-            link_jerk=jerk if math.isfinite(jerk) else 0.0, complete=True, missing=(),
+            link_jerk=jerk if math.isfinite(jerk) else 0.0, complete=True, missing=(), self_pair=_self_pair(c.reports.values()),
         )
+
+
+def closing_speed(vp: np.ndarray, vq: np.ndarray, n: np.ndarray | None) -> float:
+    """How fast two points close in along the unit separation ``n`` (positive when closing); with no direction
+    (contact) the full relative speed."""
+    rel = vp - vq
+    return float(rel @ n) if n is not None else float(np.linalg.norm(rel))
+
+
+def _self_pair(reports) -> SelfPair | None:
+    """The closest own-link pair over a cycle's shards, with its closing speed."""
+    pairs = [rep.self_pair for rep in reports if rep.self_pair is not None]
+    if not pairs:
+        return None
+    s = min(pairs, key=lambda sp: sp.distance)
+    gap = np.array(s.other_point) - np.array(s.point)
+    norm = float(np.linalg.norm(gap))
+    # in contact (coincident points): no direction, the full relative speed counts as closing
+    approach = closing_speed(np.array(s.point_velocity), np.array(s.other_velocity), gap / norm if norm > 1e-9 else None)
+    return msgspec.structs.replace(s, approach_speed=approach)
 
 
 def _t(v) -> tuple[float, float, float]:

@@ -62,6 +62,8 @@ class RobotSpec:
     brake_decel: float  # m/s^2, braking deceleration capability
     brake_jerk: float  # m/s^3
     program: Program
+    self_check: bool = True  # distances between the robot's own links (see RobotModel.self_pairs)
+    self_allowed: tuple[tuple[str, str], ...] = ()  # own link pairs never checked (like MoveIt's disabled collisions)
 
     @property
     def joint_names(self) -> list[str]:
@@ -116,6 +118,11 @@ class PolicySpec:
     hysteresis: float = 0.02
     auto_resume: bool = True
     deadline_s: float = 0.02
+    # A robot's own links against each other: hold at self_d_min, slow inside self_d_max. A
+    # robot's links pass each other closely by design (a wrist folds within centimetres of its
+    # forearm), so the zone for self-collision is far smaller than the one for other objects.
+    self_d_min: float = 0.005
+    self_d_max: float = 0.012
 
 
 @dataclass(frozen=True)
@@ -286,6 +293,9 @@ class _Doc:
         xyz = self.vector(d.get("xyz", [0, 0, 0]), _join(path, "xyz"), 3)
         if "quat" in d:
             q = self.vector(d["quat"], _join(path, "quat"), 4)
+            n = math.sqrt(sum(x * x for x in q))
+            if abs(n - 1.0) > 1e-6:
+                self.fail(_join(path, "quat"), f"not a unit quaternion (norm {n:.9g}): a pose must be a rigid transform")
             try:
                 return quat_matrix(xyz, q)
             except ValueError as exc:
@@ -382,7 +392,7 @@ def _urdf_joints(urdf_path: str):
 
 
 def _robot(doc: _Doc, v: Any, path: str, base_dir: Path, load_joints) -> RobotSpec:
-    d = doc.mapping(v, path, {"id", "urdf", "program"}, {"base", "geometry", "tool", "braking", "description"})
+    d = doc.mapping(v, path, {"id", "urdf", "program"}, {"base", "geometry", "tool", "braking", "self_collision", "description"})
     rid = doc.ident(d["id"], _join(path, "id"), "robot")
     if rid == "obstacle":
         doc.fail(_join(path, "id"), "'obstacle' is reserved (other objects are named obstacle:<id>)")
@@ -409,7 +419,25 @@ def _robot(doc: _Doc, v: Any, path: str, base_dir: Path, load_joints) -> RobotSp
     decel = doc.number(bd.get("decel", 3.0), _join(path, "braking.decel"), positive=True)
     jerk = doc.number(bd.get("jerk", 30.0), _join(path, "braking.jerk"), positive=True)
     program = _program(doc, d["program"], _join(path, "program"), joints)
-    return RobotSpec(rid, urdf, base, geometry, tuple(joints), links, tool, decel, jerk, program)
+    sp = _join(path, "self_collision")
+    sd = doc.mapping(d.get("self_collision", {}), sp, set(), {"check", "allowed"})
+    check = doc.boolean(sd.get("check", True), _join(sp, "check"))
+    allowed = []
+    av = sd.get("allowed", [])
+    if not isinstance(av, list):
+        doc.fail(_join(sp, "allowed"), f"expected a list of [link, link] pairs, got {_kind(av)}")
+    names = links + (("tool",) if tool else ())
+    for i, pair in enumerate(av):
+        pp = f"{_join(sp, 'allowed')}[{i}]"
+        if not isinstance(pair, list) or len(pair) != 2:
+            doc.fail(pp, f"expected a pair [link, link], got {_kind(pair)}")
+        for k, ln in enumerate(pair):
+            if doc.string(ln, f"{pp}[{k}]") not in names:
+                doc.fail(f"{pp}[{k}]", f"robot {rid} has no geometry link {ln!r} (links: {', '.join(names)})")
+        if pair[0] == pair[1]:
+            doc.fail(pp, f"a link is not paired with itself ({pair[0]!r})")
+        allowed.append((str(pair[0]), str(pair[1])))
+    return RobotSpec(rid, urdf, base, geometry, tuple(joints), links, tool, decel, jerk, program, check, tuple(allowed))
 
 
 def _program(doc: _Doc, v: Any, path: str, joints: list[JointSpec]) -> Program:
@@ -515,6 +543,8 @@ def _policy(doc: _Doc, v: Any, path: str) -> PolicySpec:
         doc.fail(_join(path, "d_bar"), f"d_bar {vals['d_bar']} must lie in (d_min, d_max]")
     if vals["t_ref"] <= 0:
         doc.fail(_join(path, "t_ref"), "must be > 0")
+    if not vals["self_d_min"] < vals["self_d_max"]:
+        doc.fail(_join(path, "self_d_max"), f"self_d_max {vals['self_d_max']} must be above self_d_min {vals['self_d_min']}")
     return PolicySpec(**vals)
 
 

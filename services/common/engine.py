@@ -48,6 +48,7 @@ _EYE3 = np.eye(3)
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 
 
+SELF_HORIZON = 0.1  # m: own-link pairs farther than this are proven so, not measured (see Scene.self_horizon)
 MOTION_REFRESH = 0.02  # m: a body moved further than this since the last query also gets fresh sphere bounds
 PLAN_AGE = 8  # a pair is split from memory this many queries in a row before its hulls are asked again
 TREE_DEPTH = 3  # levels of parts below a whole mesh
@@ -112,6 +113,17 @@ def _sphere_cover(mesh: trimesh.Trimesh, center: np.ndarray, radius: float) -> t
     return np.array(cs, dtype=float), np.array(rs, dtype=float)
 
 
+def _winding(mesh: trimesh.Trimesh, q: np.ndarray) -> float:
+    """Winding number of a closed mesh about point ``q`` (its frame): 1 inside, 0 outside (solid angles summed,
+    Van Oosterom and Strackee)."""
+    t = mesh.triangles - q
+    a, b, c = t[:, 0], t[:, 1], t[:, 2]
+    la, lb, lc = (np.sqrt(np.einsum("ij,ij->i", x, x)) for x in (a, b, c))
+    num = np.einsum("ij,ij->i", a, np.cross(b, c))
+    den = la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la + np.einsum("ij,ij->i", c, a) * lb
+    return float(np.arctan2(num, den).sum() / (2.0 * math.pi))
+
+
 def _hull_ok(m: trimesh.Trimesh) -> bool:
     try:
         h = m.convex_hull
@@ -130,6 +142,7 @@ class Body:
     __slots__ = (
         "name", "robot", "link", "mesh", "bvh", "obj", "hull_v", "hull_obj", "convex", "center", "radius",
         "_R", "_t", "ver", "src", "_tf_ver", "_vw_ver", "_pt", "children", "sph_c", "sph_r", "_vw", "slot",
+        "solid", "anchor", "hull_n", "hull_d",
     )  # fmt: skip
 
     def __init__(self, name: str, robot: str | None, link: str, mesh: trimesh.Trimesh, src: Body | None = None):
@@ -145,6 +158,12 @@ class Body:
         # A convex mesh is its own hull: every hull witness point is on its surface.
         self.convex = bool(mesh.is_watertight and mesh.is_convex and len(hull.vertices) == len(np.unique(v, axis=0)))
         self.hull_v = np.ascontiguousarray(hull.vertices, dtype=np.float64)
+        # A closed mesh bounds a solid: a body inside it touches it (see Scene._inside). Hull face planes
+        # (n . x <= d) give the first, cheap test of a point against it.
+        self.solid = bool(src is None and mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
+        self.anchor = v[0].copy()
+        self.hull_n = np.ascontiguousarray(hull.face_normals, dtype=np.float64)
+        self.hull_d = np.einsum("ij,ij->i", self.hull_n, hull.triangles[:, 0, :])
         faces = np.hstack([np.full((len(hull.faces), 1), 3), hull.faces]).ravel()
         self.hull_obj = fcl.CollisionObject(fcl.Convex(self.hull_v, len(hull.faces), faces), fcl.Transform())
         lo, hi = v.min(axis=0), v.max(axis=0)
@@ -258,9 +277,11 @@ class QueryResult:
     other_point: tuple[float, float, float]
     links: dict[str, PairResult]
     stats: dict = field(default_factory=dict)
+    # the closest pair of this robot's own links (self-collision), with its first link: (link, PairResult)
+    self_pair: tuple[str, PairResult] | None = None
 
     def as_json(self) -> dict:
-        return {
+        out = {
             "distance": self.distance,
             "link": self.link,
             "other": self.other,
@@ -268,6 +289,12 @@ class QueryResult:
             "other_point": list(self.other_point),
             "links": {ln: {"distance": r.distance, "other": r.other} for ln, r in self.links.items()},
         }
+        out["self"] = None  # every pair of the robot's own links beyond the self horizon
+        if self.self_pair is not None:
+            ln, r = self.self_pair
+            out["self"] = {"distance": r.distance, "link": ln, "other": r.other, "point": list(r.point),
+                           "other_point": list(r.other_point)}
+        return out
 
 
 def exact_pair(a: Body, b: Body) -> tuple[float, np.ndarray, np.ndarray]:
@@ -392,6 +419,10 @@ class Scene:
         self._ts = np.array([b._t for b in bodies])
         for i, b in enumerate(bodies):
             b._R, b._t = self._Rs[i], self._ts[i]
+        self._anchor = np.array([b.anchor for b in bodies])
+        self._centre = np.array([b.center for b in bodies])
+        self._radius = np.array([b.radius for b in bodies])
+        self._solid = np.array([b.solid for b in bodies])
         self._sph_c = np.array([b.sph_c for b in bodies])
         self._sph_r = np.array([b.sph_r for b in bodies])
         # Every body and part by slot, with its local bounding sphere, for the motion bounds
@@ -406,6 +437,10 @@ class Scene:
         #               ({(slot, slot): proven lower bound}, {(slot, slot): split}, {link slot: touching parts}))
         self._memory: dict = {}
         self._geo: dict[tuple, tuple] = {}
+        # Self-collision is sought within this distance only: the closest pair of a robot's own links
+        # when it is nearer, else none (every own pair proven farther). Far beyond the self zone, so the
+        # decider always sees the pair it acts on, and its approach, before the zone.
+        self.self_horizon = max(SELF_HORIZON, 5.0 * cell.policy.self_d_max)
         for r in cell.robots:
             self.set_robot(r.id, r.program.waypoints[0].q)
 
@@ -495,7 +530,44 @@ class Scene:
         own, others = self.own(rid, links), self.others(rid)
         if not others:
             raise ValueError(f"robot {rid}: nothing else in the cell to measure against")
-        stats = {"pairs": len(own) * len(others), "hull": 0, "certified": 0, "split": 0, "exact": 0, "cached": 0, "touching": 0}
+        stats = {"pairs": len(own) * len(others), "hull": 0, "certified": 0, "split": 0, "exact": 0, "cached": 0, "touching": 0,
+                 "inside": 0}
+        found = self._search(ckey, own, others, None, stats, per_link=True)
+        per_link = {a.link: r for a, r in zip(own, found)}
+        best = min(per_link, key=lambda ln: per_link[ln].distance)
+        r = per_link[best]
+        res = QueryResult(r.distance, best, r.other, r.point, r.other_point, per_link, stats)
+        mask = self._self_mask(rid, own)
+        if mask is not None:
+            mine = self.own(rid)
+            sp = self._search(ckey + ("self",), own, mine, mask, stats, per_link=False, limit=self.self_horizon)
+            k = min((i for i, x in enumerate(sp) if x is not None), key=lambda i: sp[i].distance, default=None)
+            if k is not None:
+                res.self_pair = (own[k].link, sp[k])
+        return res
+
+    def _self_mask(self, rid: str, own: list[Body]) -> np.ndarray | None:
+        """own x (all of the robot's bodies): True where the pair is checked for self-collision, each pair once
+        (with its first link among ``own``), or None when nothing is."""
+        m = self.models[rid]
+        pairs = m.self_pairs
+        if not pairs:
+            return None
+        names = list(m.links)
+        col = {ln: j for j, ln in enumerate(names)}
+        mask = np.zeros((len(own), len(names)), dtype=bool)
+        row = {a.link: i for i, a in enumerate(own)}
+        for a, b in pairs:
+            if a in row:
+                mask[row[a], col[b]] = True
+            elif b in row:
+                mask[row[b], col[a]] = True
+        return mask if mask.any() else None
+
+    def _search(self, ckey, own: list[Body], others: list[Body], mask, stats: dict, per_link: bool,
+                limit: float = math.inf) -> list:
+        """Per body of ``own``, its closest pair among ``others`` (where ``mask`` allows): a PairResult each when
+        ``per_link``, else only what is closer than ``limit`` and beats the best found so far (None elsewhere)."""
         mem = self._memory.get(ckey)
         okey = tuple(b.slot for b in others)
         if mem is not None and mem[3] == okey:
@@ -507,16 +579,85 @@ class Scene:
                 np.maximum(init, self._bounds0(own, others), out=init)
             memory = mem[4]
         else:
-            move, memory = None, ({}, {}, {})
+            move, memory = None, ({}, {}, {}, {})
             init = self._bounds0(own, others)
+        if mask is not None:
+            init[~mask] = math.inf  # pairs that are not checked never come up
         rows = init.tolist()
-        learned: tuple = ({}, {}, {})
-        per_link = {a.link: self._link_min(a, others, rows[i], stats, memory, move, learned) for i, a in enumerate(own)}
-        # rows now hold every whole pair's best proven bound of this query
+        learned: tuple = ({}, {}, {}, {})
+        inside = self._containment(own, others, mask, memory[3], learned[3], move, stats)
+        out = []
+        best = limit
+        for i, a in enumerate(own):
+            hit = inside.get(i)
+            if hit is not None:
+                r = hit
+            else:
+                r = self._link_min(a, others, rows[i], stats, memory, move, learned, math.inf if per_link else best)
+            if r is not None and r.distance < best:
+                best = r.distance
+            out.append(r)
+        # rows now hold every pair's best proven bound of this query
         self._memory[ckey] = (self._Rs.copy(), self._ts.copy(), np.array(rows), okey, learned)
-        best = min(per_link, key=lambda ln: per_link[ln].distance)
-        r = per_link[best]
-        return QueryResult(r.distance, best, r.other, r.point, r.other_point, per_link, stats)
+        return out
+
+    def _containment(self, own: list[Body], others: list[Body], mask, carried: dict, outside: dict, move, stats: dict) -> dict:
+        """Own bodies inside a solid other body, or holding one inside them: {row: contact PairResult}.
+
+        A point of A inside solid B means A and B share a point, whether their surfaces cross or A lies
+        wholly inside B; so one vertex (the anchor) per body and direction decides it. An anchor outside
+        B's bounding sphere (all pairs at once, from the pose arrays) or B's hull is outside B; how far
+        outside its hull is a lower bound that, less the motion since, spares the test while it stays
+        positive (``carried`` from the last query, ``outside`` collects this query's).
+        """
+        ia = [self._index[b.name] for b in own]
+        ib = [self._index[b.name] for b in others]
+        anchors = np.einsum("kij,kj->ki", self._Rs, self._anchor) + self._ts
+        centres = np.einsum("kij,kj->ki", self._Rs, self._centre) + self._ts
+        # [i, j]: own anchor i to other centre j, less j's radius; [j, i] of the second: the other way round
+        d1 = np.sqrt(((anchors[ia][:, None, :] - centres[ib][None, :, :]) ** 2).sum(axis=2)) - self._radius[ib][None, :]
+        d2 = np.sqrt(((anchors[ib][None, :, :] - centres[ia][:, None, :]) ** 2).sum(axis=2)) - self._radius[ia][:, None]
+        near = ((d1 <= 1e-9) & self._solid[ib][None, :]) | ((d2 <= 1e-9) & self._solid[ia][:, None])
+        if mask is not None:
+            near &= mask
+        hits: dict = {}
+        for i, j in zip(*np.nonzero(near)):
+            if i in hits:
+                continue
+            a, b = own[i], others[j]
+            for x, y, d in ((a, b, d1[i, j]), (b, a, d2[i, j])):
+                if not y.solid or d > 1e-9:
+                    continue
+                key = (x.slot, y.slot)
+                if move is not None:
+                    c = carried.get(key)
+                    if c is not None:
+                        c -= move[x.slot] + move[y.slot]
+                        if c > 0.0:
+                            outside[key] = c
+                            continue
+                p = anchors[self._index[x.name]]
+                gap = self._outside(p, y)
+                if gap > 0.0:
+                    outside[key] = gap
+                    continue
+                stats["inside"] += 1
+                pt = tuple(map(float, p))
+                hits[i] = PairResult(0.0, b.name, pt, pt)
+                break
+        return hits
+
+    @staticmethod
+    def _outside(p: np.ndarray, b: Body) -> float:
+        """A positive lower bound of the distance from cell-frame point ``p`` to solid ``b`` when ``p`` is outside it,
+        else 0.0 (inside, or on its surface)."""
+        q = b._R.T @ (p - b._t)
+        gap = float((b.hull_n @ q - b.hull_d).max())  # each face plane's excess is a lower bound of the distance
+        if gap > 1e-9:
+            return gap
+        if b.convex or _winding(b.mesh, q) > 0.5:
+            return 0.0
+        return 1e-12  # in a hollow of the hull, outside the solid: no cheap bound, asked again next query
 
     def forget(self) -> None:
         """Drop what past queries learned (bounds, splits, answers): the next query starts cold, with the same results."""
@@ -571,7 +712,8 @@ class Scene:
         m = d2.reshape(SPHERES, no, SPHERES * nt).min(axis=0).reshape(no, SPHERES, nt).min(axis=1)
         return np.maximum(m, 0.0, out=m)
 
-    def _link_min(self, link: Body, others: list[Body], row: list, stats: dict, memory: tuple, move, learned: tuple) -> PairResult:
+    def _link_min(self, link: Body, others: list[Body], row: list, stats: dict, memory: tuple, move, learned: tuple,
+                  limit: float = math.inf) -> PairResult | None:
         # Best-first over bounds that only grow: 0 sphere, 1 hull support gap, then either a
         # certified hull value, a split into parts, or (leaves) the exact BVH distance. A pair
         # is refined only while its bound is the smallest left, so the work stops once the
@@ -582,10 +724,11 @@ class Scene:
         # (for at most PLAN_AGE queries in a row). ``learned`` collects this query's.
         # A link that touched something last query (two parts whose triangles met) asks those two
         # parts first: still touching, 0 is its minimum and nothing else needs looking at.
-        carried, plans, touched_before = memory
-        bounds, splits, touched = learned
+        # Only pairs closer than ``limit`` are sought: None when there is none (pairs at inf never come up).
+        carried, plans, touched_before = memory[:3]
+        bounds, splits, touched = learned[:3]
         push, pop = heapq.heappush, heapq.heappop
-        best = math.inf
+        best = limit
         found = None
         hint = touched_before.get(link.slot)
         if hint is not None and any(o is hint[1].src for o in others):
@@ -682,6 +825,8 @@ class Scene:
                 tick += 1
                 continue
             split(a, b, bound, sa, sb, 0)
+        if found is None:
+            return None
         d, a, b, p, q = found
         if d == 0.0:
             touched[link.slot] = (a, b)  # the next query asks these two parts first
@@ -727,16 +872,35 @@ class Scene:
         return lb, (norm, p, q)
 
     def exhaustive(self, rid: str, links=None) -> QueryResult:
-        """Reference answer: python-fcl BVH distance over every pair of whole meshes, no pruning."""
+        """Reference answer: python-fcl BVH distance over every pair of whole meshes, no pruning; a body with a
+        vertex inside a solid one touches it (winding number, no hull shortcut); self pairs likewise."""
         own, others = self.own(rid, links), self.others(rid)
-        per_link = {}
-        for a in own:
-            best = None
-            for b in others:
-                d, p, q = reference_pair(a, b)
-                if best is None or d < best.distance:
-                    best = PairResult(d, b.name, tuple(map(float, p)), tuple(map(float, q)))
-            per_link[a.link] = best
+        per_link = {a.link: reference_min(a, others) for a in own}
         bl = min(per_link, key=lambda ln: per_link[ln].distance)
         r = per_link[bl]
-        return QueryResult(r.distance, bl, r.other, r.point, r.other_point, per_link, {"pairs": len(own) * len(others)})
+        res = QueryResult(r.distance, bl, r.other, r.point, r.other_point, per_link, {"pairs": len(own) * len(others)})
+        names = {a.link for a in own}
+        best = None
+        for x, y in self.models[rid].self_pairs if self.models[rid].spec.self_check else ():
+            if x not in names and y not in names:
+                continue
+            first, second = (x, y) if x in names else (y, x)
+            pr = reference_min(self.whole[f"{rid}:{first}"], [self.whole[f"{rid}:{second}"]])
+            if best is None or pr.distance < best[1].distance:
+                best = (first, pr)
+        res.self_pair = best
+        return res
+
+
+def reference_min(a: Body, others: list[Body]) -> PairResult:
+    best = None
+    for b in others:
+        d, p, q = reference_pair(a, b)
+        for x, y in ((a, b), (b, a)):
+            if d > 0.0 and y.solid:
+                pw = x._R @ x.anchor + x._t
+                if _winding(y.mesh, y._R.T @ (pw - y._t)) > 0.5:
+                    d, p, q = 0.0, pw, pw
+        if best is None or d < best.distance:
+            best = PairResult(d, b.name, tuple(map(float, p)), tuple(map(float, q)))
+    return best

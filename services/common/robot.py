@@ -69,6 +69,39 @@ def _link_order(u: yourdfpy.URDF) -> list[str]:
     return out
 
 
+SELF_SAMPLES = 64  # random configurations a pair must touch in to count as "always touching"
+
+
+def _always_touching(model: "RobotModel", pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    """The pairs whose meshes are in contact at every one of SELF_SAMPLES seeded random configurations."""
+    if not pairs:
+        return []
+    import fcl
+
+    meshes = model.link_meshes()
+    objs = {}
+    for ln in {x for p in pairs for x in p}:
+        m = meshes[ln]
+        bvh = fcl.BVHModel()
+        bvh.beginModel(len(m.vertices), len(m.faces))
+        bvh.addSubModel(np.asarray(m.vertices, dtype=float), np.asarray(m.faces, dtype=np.int32))
+        bvh.endModel()
+        objs[ln] = fcl.CollisionObject(bvh, fcl.Transform())
+    lo = np.array([max(j.lower, -math.pi) for j in model.spec.joints])
+    hi = np.array([min(j.upper, math.pi) for j in model.spec.joints])
+    rng = np.random.default_rng(0)
+    left = list(pairs)
+    req = fcl.CollisionRequest()
+    for _ in range(SELF_SAMPLES):
+        T = model.poses(tuple(rng.uniform(lo, hi)))
+        for ln, o in objs.items():
+            o.setTransform(fcl.Transform(T[ln][:3, :3], T[ln][:3, 3]))
+        left = [(a, b) for a, b in left if fcl.collide(objs[a], objs[b], req, fcl.CollisionResult()) > 0]
+        if not left:
+            break
+    return left
+
+
 @dataclass
 class _Joint:
     name: str
@@ -153,6 +186,7 @@ class RobotModel:
         self.links: tuple[str, ...] = spec.all_links
         self._ancestors = self._joint_ancestors()
         self._meshes: dict[str, trimesh.Trimesh] | None = None
+        self._self_excluded: dict[tuple[str, str], str] | None = None
         self._factors = [_joint_factors(j) for j in self._chain]
 
     def _joint_ancestors(self) -> dict[str, list[int]]:
@@ -195,6 +229,50 @@ class RobotModel:
             self._meshes = out
             self.links = tuple(ln for ln in self.links if ln in out)
         return self._meshes
+
+    def _geometry_parent(self, link: str) -> str | None:
+        """The nearest link above ``link`` in the chain that has geometry (the tool's is its flange link's chain)."""
+        parent = {j.child: j.parent for j in self._chain}
+        cur = self.spec.tool.link if link == TOOL_LINK else parent.get(link)
+        have = set(self.link_meshes())
+        while cur is not None and cur not in have:
+            cur = parent.get(cur)
+        return cur
+
+    @property
+    def self_excluded(self) -> dict[tuple[str, str], str]:
+        """Pairs of this robot's bodies that self-collision leaves out, with why: "adjacent" (one is the nearest
+        body above the other in the chain), "rigid" (no moving joint between them), "always touching" (in contact
+        at every one of SELF_SAMPLES random configurations, drawn the same way every time) or "allowed by the cell"."""
+        if self._self_excluded is None:
+            out: dict[tuple[str, str], str] = {}
+            self.link_meshes()  # settles self.links: the bodies with geometry
+            links = list(self.links)
+            allowed = {frozenset(p) for p in self.spec.self_allowed}
+            candidates = []
+            for i, a in enumerate(links):
+                for b in links[i + 1:]:
+                    if self._geometry_parent(a) == b or self._geometry_parent(b) == a:
+                        out[(a, b)] = "adjacent"
+                    elif self._ancestors[a] == self._ancestors[b]:
+                        out[(a, b)] = "rigid"
+                    elif frozenset((a, b)) in allowed:
+                        out[(a, b)] = "allowed by the cell"
+                    else:
+                        candidates.append((a, b))
+            for pair in _always_touching(self, candidates):
+                out[pair] = "always touching"
+            self._self_excluded = out
+        return self._self_excluded
+
+    @property
+    def self_pairs(self) -> tuple[tuple[str, str], ...]:
+        """Pairs of this robot's own bodies whose distance is checked (none when the cell turns self_collision off)."""
+        if not self.spec.self_check:
+            return ()
+        ex = self.self_excluded
+        links = list(self.links)
+        return tuple((a, b) for i, a in enumerate(links) for b in links[i + 1:] if (a, b) not in ex)
 
     def _check(self, q) -> np.ndarray:
         q = np.asarray(q, dtype=float)

@@ -70,12 +70,15 @@ class Outbox:
         self._pubs = {}
         self._enc = zenoh_encoding()
 
-    def put(self, key: str, msg: Message) -> None:
+    def put(self, key: str, msg: Message, block: bool = False) -> None:
+        """``block``: this key's samples are never dropped under congestion (the publisher waits instead), for
+        data whose every sample counts (the simulator's ground truth that judges a run)."""
         pub = self._pubs.get(key)
         if pub is None:
             import zenoh
 
-            pub = self.session.declare_publisher(key, encoding=self._enc, congestion_control=zenoh.CongestionControl.DROP)
+            cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+            pub = self.session.declare_publisher(key, encoding=self._enc, congestion_control=cc)
             self._pubs[key] = pub
         pub.put(encode(msg))
 

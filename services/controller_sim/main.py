@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
             while sim.due(now):
                 sim.step()
                 if args.truth:
-                    out.put(truth_key, sim.truth())
+                    out.put(truth_key, sim.truth(), block=True)
                 n += 1
                 if n >= MAX_CATCH_UP:
                     _log(f"sim stalled for {(now - sim.time_ns) / 1e6:.0f} ms: robots paused, ticks skipped")

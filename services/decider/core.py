@@ -60,6 +60,8 @@ class _Robot:
     approaching: bool = False
     before_fault: float = 1.0  # the override when a HOLD for bad data began: good data never restores more
     warning_ratio: float | None = None  # eq. (1)'s factor of the previous sample, when it reduced
+    cause: str = ""  # the other object of the pair acted on
+    d_min: float = 0.0  # the d_min of the pair acted on (self-collision has its own)
 
 
 def separation_speeds(msg: Closest) -> tuple[float | None, float]:
@@ -230,26 +232,48 @@ class Decider:
             r.distance = max(float(msg.distance), 0.0)
             return [self._fault(r, "stale", now_ns)]
         r.data_ok = True
+        # Two pairs decide: the closest to anything else, and the closest of the robot's own links
+        # (self-collision, with its own smaller zone). Each gives a hold test and a zone factor; the
+        # pair nearer its own d_min (relative to its zone) is the one acted on and reported.
         d = msg.distance
         d_min = self.spec.d_min
         d_max = self.d_max_for(msg)
         approaching = is_approaching(msg, self.approach, self.deadband)
-        r.distance, r.d_max, r.approaching = max(float(d), 0.0), float(d_max), approaching
+        cause = msg.other
+        sp = msg.self_pair
+        s_min, s_max = self.spec.self_d_min, self.spec.self_d_max
+        s_hold = s_clear = False
+        s_ratio = 1.0
+        if sp is not None:
+            # the override scales both links' motion: the pair's own closing speed is what it slows
+            s_approach = sp.approach_speed > self.deadband
+            s_hold = sp.distance <= s_min
+            s_clear = sp.distance > s_min + min(self.spec.hysteresis, s_max - s_min) and not s_approach
+            if s_approach and sp.distance < s_max:
+                s_ratio = zone_ratio(sp.distance, s_min, s_max)
+            e_ratio = zone_ratio(d, d_min, d_max) if approaching and d < d_max else 1.0
+            if (s_hold and d > d_min) or (not d <= d_min and s_ratio < e_ratio):
+                d, d_min, d_max, approaching, cause = sp.distance, s_min, s_max, s_approach, sp.other
+        else:
+            s_clear = True
+        r.distance, r.d_max, r.approaching, r.cause = max(float(d), 0.0), float(d_max), approaching, cause
+        r.d_min = d_min
         zone = "receding" if d < d_max else "clear"
+        below = d <= d_min or s_hold
 
         if r.hold_kind is not None:
             r.warning_ratio = None
-            if d <= d_min:
+            if below:
                 r.hold_kind = "distance"
             else:
-                clear_of_min = d > d_min + self.spec.hysteresis
+                clear_of_min = d > d_min + self.spec.hysteresis and s_clear
                 if r.hold_kind == "distance":
                     release = self.spec.auto_resume and clear_of_min and not approaching
                 else:
                     # A HOLD for bad or missing data ends with good data above d_min: it restarts low and
                     # eq. (1) slows it further if it approaches. Asking for the hysteresis here would leave
                     # a robot that was held for a late message in the zone stuck for good.
-                    release = d > d_min
+                    release = True
                 if release:
                     # Bad data must never end faster than it began: a robot slowed to 0.1 % before a
                     # late message comes back at 0.1 %, not at the restart value.
@@ -260,13 +284,13 @@ class Decider:
             r.value = 0.0
             return [self._emit(r, "hold", now_ns)]
 
-        if d <= d_min:
+        if below:
             r.hold_kind = "distance"
             r.value = 0.0
             r.warning_ratio = None
             return [self._emit(r, "hold", now_ns)]
-        if approaching and d < d_max:
-            ratio = zone_ratio(d, d_min, d_max)
+        ratio = min(zone_ratio(d, d_min, d_max) if approaching and d < d_max else 1.0, s_ratio)
+        if ratio < 1.0:
             r.value = self._reduce(r.value, ratio, dt, r.warning_ratio)
             r.warning_ratio = ratio
             return [self._emit(r, "warning", now_ns)]
@@ -300,7 +324,7 @@ class Decider:
         if r.hold_kind is None:
             return []
         fresh = r.arrival_ns is not None and now_ns - r.arrival_ns <= self.deadline_ns
-        if r.data_ok and fresh and r.distance > self.spec.d_min:
+        if r.data_ok and fresh and r.distance > (r.d_min or self.spec.d_min):
             r.hold_kind = None
             r.value = self.restart_value
             return [self._emit(r, "command", now_ns)]
@@ -390,6 +414,6 @@ class Decider:
         value = 0.0 if held else min(max(r.value, 0.0), 1.0)
         return Override(
             cell=self.cell.name, robot=r.id, cycle=r.cycle, stamp_ns=now_ns, value=value, hold=held,
-            policy=self.policy, law=self.law, distance=r.distance, d_min=self.spec.d_min, d_max=r.d_max,
-            approaching=r.approaching, reason=reason,
+            policy=self.policy, law=self.law, distance=r.distance, d_min=r.d_min or self.spec.d_min, d_max=r.d_max,
+            approaching=r.approaching, reason=reason, cause=r.cause,
         )

@@ -32,6 +32,8 @@ class RunLog:
     cell: Cell
     robots: dict[str, RobotStatus] = field(default_factory=dict)
     truth: list = field(default_factory=list)  # (stamp_ns, joints per robot, obstacle poses)
+    truth_ticks: list = field(default_factory=list)  # the simulator's tick number of each
+    causes: dict = field(default_factory=dict)
     latencies_ns: list = field(default_factory=list)  # per Override: its arrival - the gateway's receipt of its cycle's joints
     command_latencies_ns: list = field(default_factory=list)  # per command the gateway sent: sent - joints received
     received: dict = field(default_factory=dict)  # cycle -> received_ns of its joints
@@ -85,6 +87,12 @@ class RunLog:
         for oid, pose in getattr(m, "obstacles", {}).items():
             poses[oid] = quat_matrix(pose[:3], pose[3:7])
         self.truth.append((m.stamp_ns, {rid: tuple(q) for rid, q in m.robots.items()}, poses))
+        self.truth_ticks.append(m.tick)
+
+    def truth_gaps(self) -> int:
+        """Simulator ticks missing between the first and the last received (each would be a tick nobody judged)."""
+        t = self.truth_ticks
+        return sum(max(b - a - 1, 0) for a, b in zip(t, t[1:]))
 
     def finished(self) -> bool:
         return all(r.done_ns is not None for r in self.robots.values())
@@ -97,12 +105,14 @@ class RunLog:
             parts.append(f"{rid}: d {d} ovr {ov} {'HOLD' if r.hold else r.state:8s}")
         return f"cycle {self.last_cycle if self.last_cycle is not None else '-':>6} | " + " | ".join(parts)
 
-    def summary(self, policy: str, avoidance: bool, true_min: dict[str, float]) -> dict:
+    def summary(self, policy: str, avoidance: bool, true_min: dict[str, float], self_min: dict[str, float] | None = None,
+                computed: int = 0) -> dict:
         lat = np.array(self.latencies_ns, dtype=float) / 1e6
         robots = {}
         for rid, r in self.robots.items():
             robots[rid] = {
                 "min_true_distance": _finite(true_min.get(rid)),
+                "min_self_distance": _finite((self_min or {}).get(rid)),
                 "min_override": r.min_override if avoidance else 1.0,
                 "holds": r.holds,
                 "finished": r.done_ns is not None,
@@ -114,6 +124,7 @@ class RunLog:
             "avoidance": avoidance,
             "cycles": len(self.cycles),
             "latency_ms": {"p50": float(np.percentile(lat, 50)) if len(lat) else None, "p99": float(np.percentile(lat, 99)) if len(lat) else None},
+            "truth": {"ticks": len(self.truth_ticks), "gaps": self.truth_gaps(), "computed": computed},
             "robots": robots,
         }
 

@@ -252,8 +252,10 @@ def _run(cell, args, logdir: Path, out) -> dict:
         for s, h in old.items():
             signal.signal(s, h)
     print(f"computing the true minimum distance over {len(log.truth)} simulator ticks ...", file=out, flush=True)
-    true_min, _ = true_min_distances(cell, log.truth)
-    return log.summary(policy, avoidance, true_min)
+    true_min, computed, self_min = true_min_distances(cell, log.truth)
+    if log.truth_gaps():
+        raise RunFailed(f"{log.truth_gaps()} simulator ticks never arrived: the true minimum would not cover them")
+    return log.summary(policy, avoidance, true_min, self_min, computed)
 
 
 def _tail(text: str, n: int = 6) -> str:
@@ -263,10 +265,14 @@ def _tail(text: str, n: int = 6) -> str:
 
 def _print_summary(s: dict, out) -> None:
     print(f"cell {s['cell']}, policy {s['policy']}, avoidance {'on' if s['avoidance'] else 'off'}, {s['cycles']} cycles", file=out)
+    tr = s["truth"]
+    print(f"judged {tr['ticks']} simulator ticks (none missing), {tr['computed']} computed exactly", file=out)
     lat = s["latency_ms"]
     if lat["p50"] is not None:
         print(f"loop latency (joints received -> override sent): p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms", file=out)
     for rid, r in s["robots"].items():
         d = "n/a" if r["min_true_distance"] is None else f"{r['min_true_distance']:.4f} m"
+        if r["min_self_distance"] is not None:
+            d += f" (own links {r['min_self_distance']:.4f} m)"
         t = "not finished" if not r["finished"] else f"finished in {r['program_time_s']:.2f} s"
         print(f"  {rid}: true min distance {d}, min override {100 * r['min_override']:.1f} %, holds {r['holds']}, {t}", file=out)

@@ -43,16 +43,20 @@ def reach_bounds(scene: Scene, rid: str) -> np.ndarray:
 
 
 def true_min_distances(cell: Cell, ticks: list[tuple[int, dict[str, tuple[float, ...]], dict[str, np.ndarray]]],
-                       scene: Scene | None = None) -> tuple[dict[str, float], int]:
+                       scene: Scene | None = None) -> tuple[dict[str, float], int, dict[str, float]]:
     """Per robot, the exact minimum over every tick of (stamp_ns, joints per robot, 4x4 pose per dynamic obstacle).
 
-    Returns (minimum per robot, number of ticks computed exactly).
+    Returns (minimum to anything else per robot, number of ticks computed exactly, minimum between the
+    robot's own links per robot: inf when every own pair stayed beyond the engine's self horizon).
     """
     scene = scene or Scene(cell)
     R = {r.id: reach_bounds(scene, r.id) for r in cell.robots}
     obstacle_r = {o.id: float(np.max(np.linalg.norm(scene.whole[f"obstacle:{o.id}"].mesh.vertices, axis=1))) for o in cell.obstacles}
     best = {r.id: math.inf for r in cell.robots}
+    best_self = {r.id: math.inf for r in cell.robots}
+    horizon = scene.self_horizon
     last_d = {r.id: None for r in cell.robots}
+    last_self = {r.id: None for r in cell.robots}
     moved = {r.id: 0.0 for r in cell.robots}
     computed = 0
     prev = None
@@ -68,22 +72,30 @@ def true_min_distances(cell: Cell, ticks: list[tuple[int, dict[str, tuple[float,
                     odisp = max(odisp, float(np.linalg.norm(T[:3, 3] - P[:3, 3])) + dtheta * obstacle_r[oid])
             for rid in moved:
                 # any pair involving this robot closes by at most its own and the fastest other's displacement
-                others = max([disp.get(o, math.inf) for o in disp if o != rid] + [odisp, 0.0])
-                moved[rid] += disp.get(rid, math.inf) + others
+                # (two of its own links: its own twice)
+                own = disp.get(rid, math.inf)
+                others = max([disp.get(o, math.inf) for o in disp if o != rid] + [odisp, own])
+                moved[rid] += own + others
         # once a robot's minimum is 0 (contact) nothing can lower it
-        todo = [rid for rid in best if best[rid] > 0.0 and (last_d[rid] is None or last_d[rid] - moved[rid] <= best[rid])]
+            # own pairs are followed exactly below half the self horizon (beyond, a query only says "beyond")
+        todo = [rid for rid in best if min(best[rid], best_self[rid]) > 0.0 and (
+            last_d[rid] is None or last_d[rid] - moved[rid] <= best[rid]
+            or last_self[rid] - moved[rid] <= min(best_self[rid], horizon / 2))]
         if todo:
             for rid, q in joints.items():
                 scene.set_robot(rid, q)
             for oid, T in poses.items():
                 scene.set_obstacle(oid, T)
             for rid in todo:
-                d = scene.query(rid).distance
+                res = scene.query(rid)
+                d_self = res.self_pair[1].distance if res.self_pair is not None else horizon
                 computed += 1
-                last_d[rid], moved[rid] = d, 0.0
-                best[rid] = min(best[rid], d)
+                last_d[rid], last_self[rid], moved[rid] = res.distance, d_self, 0.0
+                best[rid] = min(best[rid], res.distance)
+                if res.self_pair is not None:
+                    best_self[rid] = min(best_self[rid], d_self)
         prev = (stamp, joints, poses)
-    return best, computed
+    return best, computed, best_self
 
 
 def _angle(R: np.ndarray) -> float:

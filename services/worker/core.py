@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.messages import DistanceReport, JointState, LinkDistance, ObstaclePose
+from protocol.messages import DistanceReport, JointState, LinkDistance, ObstaclePose, SelfPair
 from services.common.cell import Cell, quat_matrix, shard_links
 from services.common.engine import Scene
 
@@ -186,7 +186,16 @@ class Worker:
             unknown=tuple(unknown),
             inputs=inputs,
             poses=poses,
+            self_pair=self._self_pair(used[self.robot], res.self_pair),
         )
+
+    def _self_pair(self, js: JointState, found) -> SelfPair | None:
+        if found is None:
+            return None
+        link, r = found
+        _, _, other = r.other.partition(":")
+        return SelfPair(distance=r.distance, link=link, other=r.other, point=r.point, other_point=r.other_point,
+                        point_velocity=self._velocity(js, link, r.point), other_velocity=self._velocity(js, other, r.other_point))
 
     def _velocity(self, js: JointState, link: str, point) -> tuple[float, float, float]:
         """A point fixed to ``link`` of robot ``js.robot``, moving with the velocities of the joints just measured with."""
