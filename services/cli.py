@@ -11,6 +11,7 @@ VERBS = {
     "run": ("services.launcher.main", "run every service of a cell on this host and summarise the run"),
     "check": ("services.tools.check", "validate a cell file (--json: print the resolved cell)"),
     "distance": ("services.tools.distance", "exact minimum distances of every robot at given joints"),
+    "view": ("services.tools.view", "PNG of the cell at given joints: links, tools, obstacles and each robot's closest segment"),
     "sim": ("services.controller_sim.main", "robot controller simulator serving the ASCII protocol over TCP"),
     "gateway": ("services.gateway.main", "controller gateway: joints onto Zenoh, overrides to the controller"),
     "worker": ("services.worker.main", "distance worker: exact minimum distances of one robot (or shard) per cycle"),

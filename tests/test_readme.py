@@ -65,6 +65,8 @@ def test_the_example_commands_run_in_order():
             assert "recomputed and equal" in out
         if args[0] == "plot":
             assert all(Path(p).is_file() for p in out.split())
+        if args[0] == "view":
+            assert Path(out.strip()).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_the_by_hand_block_runs_as_a_system(tmp_path):

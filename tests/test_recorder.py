@@ -9,6 +9,7 @@ import os
 import time
 from collections import defaultdict
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -23,17 +24,22 @@ from protocol.messages import (
     ObstaclePose,
     Override,
     SimTruth,
+    decode,
     encode,
 )
-from services.common.cell import load_cell
+from services.common.bodies import body_poses
+from services.common.cell import load_cell, quat_matrix
 from services.recorder.core import (
     META_CELL,
     META_FILES,
     TraceError,
     TraceWriter,
+    body_frame,
     make_provenance,
     read_info,
     read_messages,
+    viz_bodies_topic,
+    viz_transforms_topic,
 )
 
 CELL = "two_arm"
@@ -187,11 +193,12 @@ def test_trace_round_trips_through_the_standard_reader(tmp_path, cell):
     ]
 
 
-def test_schemas_validate_what_is_recorded_and_the_3d_view(tmp_path):
+def test_schemas_validate_what_is_recorded_and_the_3d_view(tmp_path, cell):
     jsonschema = pytest.importorskip("jsonschema")
     path = tmp_path / "v.mcap"
     with open(path, "wb") as f:
-        tw = TraceWriter(f, viz=(0.02, 0.45))
+        tw = TraceWriter(f, viz=(0.02, 0.45), bodies=cell)
+        tw.add_bodies(T0)
         for k, p, t in run_messages(0.1):
             tw.write(k, p, t)
         tw.write(keys.closest(CELL, "ur10"), encode(closest("ur10", 99, T0, d=0.01)), T0 + 10**9)
@@ -199,6 +206,8 @@ def test_schemas_validate_what_is_recorded_and_the_3d_view(tmp_path):
     rows = list(read_messages(path))
     for schema, ch, m in rows:
         jsonschema.Draft202012Validator(json.loads(schema.data)).validate(json.loads(m.data))
+    assert {ch.topic for _, ch, _ in rows} >= {viz_bodies_topic(CELL), viz_transforms_topic(CELL)}
+    assert [ch.topic for _, ch, _ in rows].count(viz_bodies_topic(CELL)) == 1
     viz = [(ch, m) for _, ch, m in rows if ch.topic == "cellguard/two_arm/viz/closest"]
     closests = [m for _, ch, m in rows if ch.metadata.get("kind") == "closest"]
     assert len(viz) == len(closests) > 0
@@ -209,6 +218,160 @@ def test_schemas_validate_what_is_recorded_and_the_3d_view(tmp_path):
     assert [(p["x"], p["y"], p["z"]) for p in last["lines"][0]["points"]] == [(0.0, 0.1, 0.2), (0.0, 0.1, 0.5)]
     assert last["lines"][0]["color"]["r"] > 0.8 and last["lines"][0]["color"]["g"] < 0.2  # 1 cm: red
     assert "10 mm" in last["texts"][0]["text"]
+
+
+# --- the cell's bodies for Foxglove: meshes once, frames every joint cycle -----------------------
+
+
+def _pose(tf) -> np.ndarray:
+    """A published foxglove.FrameTransform as the 4x4 child2parent."""
+    t, r = tf["translation"], tf["rotation"]
+    return quat_matrix((t["x"], t["y"], t["z"]), (r["x"], r["y"], r["z"], r["w"]))
+
+
+def _read_bodies(path, cell):
+    """(SceneUpdate messages on the bodies topic, [(FrameTransforms message, its JSON)], {(robot, cycle): JointState}) by mcap's own reader."""
+    scenes, frames, joints = [], [], {}
+    with open(path, "rb") as f:
+        for schema, ch, m in make_reader(f).iter_messages(log_time_order=False):
+            if ch.topic == viz_bodies_topic(cell.name):
+                assert schema.name == "foxglove.SceneUpdate" and ch.metadata["kind"] == "viz"
+                scenes.append(json.loads(m.data))
+            elif ch.topic == viz_transforms_topic(cell.name):
+                assert schema.name == "foxglove.FrameTransforms" and ch.metadata["kind"] == "viz" and ch.message_encoding == "json"
+                frames.append((m, json.loads(m.data)))
+            elif ch.metadata.get("kind") == "joints" and ch.schema_id:
+                js = decode(m.data, JointState)
+                joints[(js.robot, js.cycle)] = js
+    return scenes, frames, joints
+
+
+def _check_frames(cell, models, frames, joints, tol=1e-9):
+    """Every FrameTransforms is body_poses of its cycle's joints; returns the cycles seen."""
+    cycles = []
+    for m, d in frames:
+        tfs = {t["child_frame_id"]: t for t in d["transforms"]}
+        assert {t["parent_frame_id"] for t in d["transforms"]} == {"cell"}
+        stamps = {t["child_frame_id"].partition("/")[0]: t["timestamp"]["sec"] * 10**9 + t["timestamp"]["nsec"] for t in d["transforms"]}
+        # the cycle: the one whose joints carry these stamps
+        cycle = next(c for (r, c), js in joints.items() if r == cell.robots[0].id and js.stamp_ns == stamps[r])
+        q = {r.id: joints[(r.id, cycle)].positions for r in cell.robots}
+        for r in cell.robots:
+            assert stamps[r.id] == joints[(r.id, cycle)].stamp_ns
+        want = body_poses(cell, models, q)
+        assert set(tfs) == {body_frame(n) for n in want}
+        for name, T in want.items():
+            assert np.abs(_pose(tfs[body_frame(name)]) - T).max() <= tol, name
+        assert m.publish_time == max(joints[(r.id, cycle)].stamp_ns for r in cell.robots)
+        cycles.append(cycle)
+    return cycles
+
+
+def test_bodies_once_and_their_frames_every_cycle_read_back_by_mcap(tmp_path, cell):
+    from services.common.bodies import body_meshes, models_of
+
+    models = models_of(cell)
+    meshes = body_meshes(cell, models)
+    msgs = run_messages(0.2)
+    n = 50
+    wrong_count = JointState(cell=CELL, robot="ur5", cycle=n, stamp_ns=T0 + n * 4 * MS, received_ns=T0, positions=(0.1,) * 5,
+                             velocities=(0.0,) * 6, override=1.0, state="RUN")
+    j5, j10, t = keys.joints(CELL, "ur5"), keys.joints(CELL, "ur10"), T0 + 10**9
+    late = [
+        (j5, encode(wrong_count), t),  # cycle 50: 5 values for 6 joints (a valid JointState all the same)
+        (j10, encode(joint("ur10", n, T0 + n * 4 * MS)), t + 1),
+        (j5, b"{not json", t + 2),
+        (j10, encode(joint("ur10", n + 1, T0 + (n + 1) * 4 * MS)), t + 3),
+        (j5, encode(joint("ur5", n + 1, T0 + (n + 1) * 4 * MS)), t + 4),
+    ]
+    path = tmp_path / "b.mcap"
+    with open(path, "wb") as f:
+        tw = TraceWriter(f, viz=(0.02, 0.45), bodies=cell)  # add_bodies not called: the first whole cycle writes them first
+        for k, p, t in msgs + late:
+            tw.write(k, p, t)
+        tw.finish(T0 + 2 * 10**9)
+    assert tw.bodies.skipped == 1 and tw.raw == {"undecodable": 1}  # 5 joint values: no view of that cycle, recorded all the same
+
+    scenes, frames, joints = _read_bodies(path, cell)
+    # the meshes once, before any frame, one entity per body in its own frame, every triangle of its mesh
+    assert len(scenes) == 1
+    ents = {e["frame_id"]: e for e in scenes[0]["entities"]}
+    assert list(ents) == [body_frame(b) for b in meshes] and "ur10/tool" in ents and "obstacle/block" in ents
+    for name, mesh in meshes.items():
+        e = ents[body_frame(name)]
+        assert e["frame_locked"] is True and e["lifetime"] == {"sec": 0, "nsec": 0} and e["id"] == f"body/{body_frame(name)}"
+        (tri,) = e["triangles"]
+        assert len(tri["indices"]) == 3 * len(mesh.faces) and tri["indices"] == mesh.faces.reshape(-1).tolist()
+        pts = np.array([(p["x"], p["y"], p["z"]) for p in tri["points"]])
+        assert pts.shape == mesh.vertices.shape and np.abs(pts - mesh.vertices).max() <= 1e-6
+    assert ents["ur10/tool"]["triangles"][0]["color"] != ents["ur10/wrist_3_link"]["triangles"][0]["color"]
+
+    # a FrameTransforms per whole cycle: 0..49 and 51 (cycle 50's ur5 joints are malformed)
+    cycles = _check_frames(cell, models, frames, joints)
+    assert cycles == list(range(n)) + [n + 1]
+
+    # the torch, independently of body_poses: the published ur10/tool frame applied to the tool mesh puts it
+    # where the flange pose times the tool pose does
+    spec = cell.robot("ur10")
+    torch = meshes["ur10:tool"].vertices
+    ents_pts = np.array([(p["x"], p["y"], p["z"]) for p in ents["ur10/tool"]["triangles"][0]["points"]])
+    for m, d in frames[::10]:
+        tf = next(t for t in d["transforms"] if t["child_frame_id"] == "ur10/tool")
+        stamp = tf["timestamp"]["sec"] * 10**9 + tf["timestamp"]["nsec"]
+        js = next(j for (r, _), j in joints.items() if r == "ur10" and j.stamp_ns == stamp)
+        T = _pose(tf)
+        ref = models["ur10"].fk(js.positions)[spec.tool.link] @ spec.tool.pose
+        assert np.abs((torch @ T[:3, :3].T + T[:3, 3]) - (torch @ ref[:3, :3].T + ref[:3, 3])).max() <= 1e-9
+        assert np.abs((ents_pts @ T[:3, :3].T + T[:3, 3]) - (torch @ ref[:3, :3].T + ref[:3, 3])).max() <= 1e-6
+        # and it sticks out of the flange along the flange's axis (+y of wrist_3_link for the UR)
+        flange = models["ur10"].fk(js.positions)["wrist_3_link"]
+        out = (torch @ T[:3, :3].T + T[:3, 3] - flange[:3, 3]) @ flange[:3, 1]
+        assert out.min() > 0.09 and out.max() > 0.3
+
+
+def test_a_dynamic_obstacle_frame_follows_its_pose_messages(tmp_path):
+    from services.common.bodies import models_of
+    from services.common.cell import load_cell as load
+    from conftest import PANEL
+
+    panel = load(PANEL)
+    q0 = panel.robots[0].program.waypoints[0].q
+    clamp = next(o for o in panel.obstacles if o.id == "clamp")
+
+    def js(c):
+        return encode(JointState(cell="panel", robot="xarm7", cycle=c, stamp_ns=T0 + c * MS, received_ns=T0, positions=tuple(q0),
+                                 velocities=(0.0,) * 7, override=1.0, state="RUN"))
+
+    def pose(position, orientation=(0.0, 0.0, 0.0, 1.0), obstacle="clamp"):
+        return encode(ObstaclePose(cell="panel", obstacle=obstacle, stamp_ns=T0, position=position, orientation=orientation))
+
+    jk, ck = keys.joints("panel", "xarm7"), keys.obstacle_pose("panel", "clamp")
+    seq = [
+        (jk, js(0), T0),
+        (ck, pose((0.37, 0.0, 0.47), (0.0, 0.0, 0.6, 0.8)), T0 + 1),
+        (jk, js(1), T0 + 2),
+        (ck, pose((0.1, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0)), T0 + 3),  # no rotation: skipped
+        (keys.obstacle_pose("panel", "panel"), pose((9.0, 9.0, 9.0), obstacle="panel"), T0 + 4),  # a static obstacle
+        (jk, js(2), T0 + 5),
+    ]
+    path = tmp_path / "p.mcap"
+    with open(path, "wb") as f:
+        tw = TraceWriter(f, bodies=panel)
+        tw.add_bodies(T0)
+        for k, p, t in seq:
+            tw.write(k, p, t)
+        tw.finish(T0 + 10)
+    scenes, frames, joints = _read_bodies(path, panel)
+    assert len(scenes) == 1 and len(frames) == 3
+    clamp_at = [_pose(next(t for t in d["transforms"] if t["child_frame_id"] == "obstacle/clamp")) for _, d in frames]
+    panel_at = [_pose(next(t for t in d["transforms"] if t["child_frame_id"] == "obstacle/panel")) for _, d in frames]
+    moved = quat_matrix((0.37, 0.0, 0.47), (0.0, 0.0, 0.6, 0.8))
+    assert np.abs(clamp_at[0] - clamp.pose).max() <= 1e-9  # no pose yet: where the cell puts it
+    assert np.abs(clamp_at[1] - moved).max() <= 1e-9 and np.abs(clamp_at[2] - moved).max() <= 1e-9  # a zero quaternion is no pose
+    assert all(np.abs(T - panel.obstacle("panel").pose).max() <= 1e-9 for T in panel_at)  # static: poses on its key are not its
+    assert tw.bodies.skipped == 1
+    tool = body_poses(panel, models_of(panel), {"xarm7": q0})["xarm7:tool"]
+    assert all(np.abs(_pose(next(t for t in d["transforms"] if t["child_frame_id"] == "xarm7/tool")) - tool).max() <= 1e-9 for _, d in frames)
 
 
 def test_a_cut_file_reads_up_to_its_last_complete_chunk(tmp_path):
@@ -345,6 +508,18 @@ def test_record_a_real_run_then_sigterm_and_kill9(spawn, router, tmp_path):
     assert {s.name for s in info.schemas.values()} >= {"JointState", "SimTruth"}
     alive = {c.topic for c in info.channels.values() if c.metadata.get("kind") == "alive"}
     assert any("/alive/gateway/" in t for t in alive) and any("/alive/sim/" in t for t in alive), alive
+
+    # the cell's bodies for Foxglove: the meshes once before any frame, the frames of every whole joint cycle
+    from services.common.bodies import models_of
+
+    cell = load_cell(TWO_ARM)
+    scenes = [m for _, ch, m in rows if ch.topic == viz_bodies_topic(CELL)]
+    frames = [(m, json.loads(m.data)) for _, ch, m in rows if ch.topic == viz_transforms_topic(CELL)]
+    joints = {(js.robot, js.cycle): js for js in (decode(m.data, JointState) for _, ch, m in rows if ch.metadata.get("kind") == "joints")}
+    whole = {c for (r, c) in joints if r == "ur5" and ("ur10", c) in joints}
+    assert len(scenes) == 1 and frames and scenes[0].log_time <= min(m.log_time for m, _ in frames)
+    assert 0.99 * len(whole) <= len(frames) <= len(whole), (len(frames), len(whole))
+    _check_frames(cell, models_of(cell), frames[:: max(1, len(frames) // 25)], joints)
 
     # B was killed: no footer, yet everything up to its last flush reads back, same bytes as A got
     b_info = read_info(b_path)

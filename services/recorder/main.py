@@ -25,7 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="longest a received sample stays in memory before it is in the file, i.e. what kill -9 may lose (default 0.25)")
     p.add_argument("--chunk-kib", type=_kib, default=64, metavar="KIB", help="zstd chunk size (default 64)")
     p.add_argument("--no-viz", action="store_true",
-                   help="do not add the 3D view channel cellguard/<cell>/viz/closest (foxglove.SceneUpdate of each Closest)")
+                   help="do not add the 3D view channels: cellguard/<cell>/viz/closest (foxglove.SceneUpdate of each Closest), "
+                        "cellguard/<cell>/viz/bodies (the bodies' meshes, once) and cellguard/<cell>/viz/transforms "
+                        "(foxglove.FrameTransforms of every joint cycle)")
     add_zenoh_arguments(p)
 
 
@@ -89,8 +91,10 @@ def run(args: argparse.Namespace) -> int:
 
     viz = None if args.no_viz else (cell.policy.d_min, cell.policy.d_max)
     try:
-        tw = TraceWriter(f, chunk_size=args.chunk_kib * 1024, flush_interval_ns=int(args.flush_interval * 1e9), viz=viz)
+        tw = TraceWriter(f, chunk_size=args.chunk_kib * 1024, flush_interval_ns=int(args.flush_interval * 1e9), viz=viz,
+                         bodies=None if args.no_viz else cell)
         tw.add_provenance(prov, clock())
+        tw.add_bodies(clock())
     except OSError as exc:
         session.close()
         print(f"error: cannot write {out_path}: {exc.strerror or exc}", file=sys.stderr, flush=True)

@@ -13,10 +13,21 @@ class UsageError(ValueError):
 
 
 def add_arguments(p) -> None:
+    add_pose_arguments(p)
+    p.add_argument("--json", action="store_true", help="print JSON")
+
+
+def add_pose_arguments(p) -> None:
+    """CELL, --joints and --obstacle, as `cellguard distance` and `cellguard view` take them."""
     p.add_argument("cell", metavar="CELL", help="cell YAML file")
     p.add_argument("--joints", default="", metavar="'R1=q1,q2,...;R2=...'", help="joint values per robot (rad); robots left out stay at their program's first waypoint")
     p.add_argument("--obstacle", action="append", default=[], metavar="ID=x,y,z[,qx,qy,qz,qw]", help="pose of an obstacle (repeatable)")
-    p.add_argument("--json", action="store_true", help="print JSON")
+
+
+def read_poses(args):
+    """(cell, {robot: joints given}, [(obstacle, 4x4 given)]) from add_pose_arguments' options; raises CellError or UsageError."""
+    cell = load_cell(args.cell)
+    return cell, parse_joints(args.joints, cell), [parse_obstacle(o, cell) for o in args.obstacle]
 
 
 def parse_joints(text: str, cell) -> dict[str, tuple[float, ...]]:
@@ -69,9 +80,7 @@ def parse_obstacle(text: str, cell):
 
 def run(args) -> int:
     try:
-        cell = load_cell(args.cell)
-        joints = parse_joints(args.joints, cell)
-        poses = [parse_obstacle(o, cell) for o in args.obstacle]
+        cell, joints, poses = read_poses(args)
     except (CellError, UsageError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
