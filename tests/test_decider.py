@@ -549,3 +549,56 @@ def test_good_data_after_a_fault_never_restores_more_than_before(cell):
     back = dec.on_closest(Closest(**base, cycle=41, stamp_ns=t, distance=0.2, point_velocity=(0.0, 0.0, 0.0), approach_speed=0.0,
                                   link_speed=0.0, complete=True), t)[0]
     assert not back.hold and back.value <= value * 1.2 + 1e-12
+
+
+# --- self-collision: the robot's own closest pair, with its own zone -----------------
+
+def with_self(msg: Closest, d: float, closing: float) -> Closest:
+    """``msg`` with a self pair (forearm vs the robot's own tool) ``d`` apart, closing at ``closing`` m/s."""
+    from protocol.messages import SelfPair
+
+    sp = SelfPair(distance=d, link="forearm_link", other=f"{msg.robot}:tool", point=(0.0, 0.0, 0.0), other_point=(0.0, d, 0.0),
+                  point_velocity=(0.0, closing, 0.0), other_velocity=(0.0, 0.0, 0.0), approach_speed=closing)
+    return msgspec.structs.replace(msg, self_pair=sp)
+
+
+def test_a_self_pair_inside_its_zone_slows_the_robot_and_is_named_while_the_world_is_clear(cell):
+    dec = Decider(cell, "constant", "linear", start_ns=T0, start_value=1.0)
+    p = cell.policy
+    d_zone = dec.self_zone("ur5", 0.1)
+    assert p.self_d_max < d_zone < p.d_max  # grows with the closing speed, far below the other zone
+    d = (p.self_d_min + d_zone) / 2
+    out = dec.on_closest(with_self(closest(1.0), d, 0.1), T0 + LAT)[0]
+    assert out.reason == "warning" and out.cause == "ur5:tool" and not out.hold
+    assert out.distance == d and out.d_min == p.self_d_min and out.d_max == pytest.approx(d_zone)
+    assert out.value == pytest.approx(zone_ratio(d, p.self_d_min, d_zone))
+    # the same pair receding: not slowed (the override recovers)
+    back = dec.on_closest(with_self(closest(1.0, cycle=1), d, -0.1), T0 + 4 * MS + LAT)[0]
+    assert back.reason == "clear" and back.value > out.value
+
+
+def test_a_self_pair_at_self_d_min_holds_and_releases_only_clear_of_it(cell):
+    dec = Decider(cell, "constant", "linear", start_ns=T0, start_value=1.0)
+    p = cell.policy
+    held = dec.on_closest(with_self(closest(1.0), p.self_d_min, 0.05), T0 + LAT)[0]
+    assert held.hold and held.reason == "hold" and held.cause == "ur5:tool"
+    still = dec.on_closest(with_self(closest(1.0, cycle=1), p.self_d_min + 0.001, 0.0), T0 + 4 * MS + LAT)[0]
+    assert still.hold  # inside the hysteresis
+    free = dec.on_closest(with_self(closest(1.0, cycle=2), p.self_d_max + 0.01, 0.0), T0 + 8 * MS + LAT)[0]
+    assert not free.hold and free.value > 0.0
+
+
+def test_the_pair_nearer_its_own_limit_governs(cell):
+    p = cell.policy
+    # the world inside its zone (approaching), the own pair barely inside its own: the world governs
+    dec = Decider(cell, "constant", "linear", start_ns=T0, start_value=1.0)
+    d_world = p.d_min + 0.1 * (p.d_max - p.d_min)
+    out = dec.on_closest(with_self(closest(d_world, 0.2), dec.self_zone("ur5", 0.01) - 1e-4, 0.01), T0 + LAT)[0]
+    assert out.cause == "ur10:forearm_link" and out.distance == d_world
+    assert out.value == pytest.approx(zone_ratio(d_world, p.d_min, p.d_max))
+    # a self pair at its d_min holds even with the world clear; a world contact holds whatever the self pair
+    dec = Decider(cell, "constant", "linear", start_ns=T0, start_value=1.0)
+    assert dec.on_closest(with_self(closest(1.0), 0.0, 0.0), T0 + LAT)[0].hold
+    dec = Decider(cell, "constant", "linear", start_ns=T0, start_value=1.0)
+    out = dec.on_closest(with_self(closest(0.0), 0.05, 0.0), T0 + LAT)[0]
+    assert out.hold and out.cause == "ur10:forearm_link"

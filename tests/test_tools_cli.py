@@ -1,6 +1,7 @@
 """`cellguard check` and `cellguard distance`: output shapes and errors, through the real command."""
 
 import json
+from pathlib import Path
 import subprocess
 import sys
 
@@ -22,7 +23,8 @@ def test_check_json_shape():
     d = json.loads(out.stdout)
     assert d["cell"] == "two_arm"
     r = d["robots"][0]
-    assert set(r) == {"id", "urdf", "base", "geometry", "joints", "limits", "links", "tool"}
+    assert set(r) == {"id", "urdf", "base", "geometry", "joints", "limits", "links", "tool", "self_collision"}
+    assert r["self_collision"]["check"] is True and ["wrist_1_link", "wrist_3_link"] in r["self_collision"]["allowed"]
     assert r["urdf"].startswith("/") and r["urdf"].endswith("ur5_robot.urdf")
     assert np.array(r["base"]).shape == (4, 4) and r["geometry"] == "collision"
     assert len(r["joints"]) == 6 and len(r["limits"]) == 6 and all(len(x) == 2 for x in r["limits"])
@@ -41,6 +43,36 @@ def test_check_plain_and_bad_cell(tmp_path):
     out = cellguard("check", str(bad))
     assert out.returncode == 2
     assert str(bad) in out.stderr and "robots" in out.stderr
+
+
+def test_check_warns_of_contact_at_the_first_waypoint_and_names_the_pair(tmp_path):
+    text = (Path(TWO_ARM).read_text().replace("meshes/", str(Path(TWO_ARM).parent / "meshes") + "/")
+            .replace("pose: {xyz: [0.30205, 0.52078, 0.75]}", "pose: {xyz: [0.0, 0.0, 0.75]}"))  # the block on the UR5
+    cell = tmp_path / "touching.yaml"
+    cell.write_text(text)
+    out = cellguard("check", str(cell))
+    assert out.returncode == 0 and "valid" in out.stdout
+    assert "warning:" in out.stderr and "touches obstacle:block at the program's first waypoint" in out.stderr
+    assert "ur5:" in out.stderr
+    out = cellguard("check", TWO_ARM)
+    assert out.returncode == 0 and "warning" not in out.stderr, out.stderr
+
+
+@pytest.mark.parametrize("edit, where, why", [
+    (("link: wrist_3_link", "link: no_such_link"), "robots[0].tool.link", "no link 'no_such_link'"),
+    (("pose: {xyz: [0.0, 0.0823, 0.0], rpy: [-1.5707963267948966, 0.0, 0.0]}", "pose: {xyz: [0, 0, 0], quat: [0, 0, 0, 2]}"),
+     "robots[0].tool.pose.quat", "rigid transform"),
+    (("allowed: [[wrist_1_link, wrist_3_link]", "allowed: [[wrist_1_link, elbow]"), "robots[0].self_collision.allowed[0][1]",
+     "no geometry link 'elbow'"),
+])
+def test_bad_tool_and_self_collision_entries_name_the_key(tmp_path, edit, where, why):
+    text = Path(TWO_ARM).read_text().replace("meshes/", str(Path(TWO_ARM).parent / "meshes") + "/")
+    assert edit[0] in text
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(text.replace(edit[0], edit[1], 1))
+    out = cellguard("check", str(bad))
+    assert out.returncode == 2, out.stderr
+    assert where in out.stderr and why in out.stderr, out.stderr
 
 
 def test_distance_json_shape_and_values():

@@ -123,6 +123,16 @@ class PolicySpec:
     # forearm), so the zone for self-collision is far smaller than the one for other objects.
     self_d_min: float = 0.005
     self_d_max: float = 0.012
+    self_slow_time: float = 0.25  # s the controller takes to bring the override down (see Decider.self_zone)
+
+
+SELF_HORIZON = 0.1  # m: own-link pairs farther than this are proven so, not measured
+
+
+def self_horizon(policy: PolicySpec) -> float:
+    """How far the engine measures pairs of a robot's own links: beyond, it only proves them farther. Far beyond
+    the self zone, so the decider sees the pair it acts on, and its approach, before the zone."""
+    return max(SELF_HORIZON, 5.0 * policy.self_d_max)
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,7 @@ import trimesh
 
 from services.common import meshes as meshlib
 from services.common.bodies import obstacle_body, obstacle_mesh, robot_body
-from services.common.cell import Cell
+from services.common.cell import Cell, self_horizon
 from services.common.robot import RobotModel
 
 CERT_TOL = 5e-10  # m: certified hull values are within this of the BVH distance
@@ -48,7 +48,6 @@ _EYE3 = np.eye(3)
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 
 
-SELF_HORIZON = 0.1  # m: own-link pairs farther than this are proven so, not measured (see Scene.self_horizon)
 MOTION_REFRESH = 0.02  # m: a body moved further than this since the last query also gets fresh sphere bounds
 PLAN_AGE = 8  # a pair is split from memory this many queries in a row before its hulls are asked again
 TREE_DEPTH = 3  # levels of parts below a whole mesh
@@ -438,9 +437,8 @@ class Scene:
         self._memory: dict = {}
         self._geo: dict[tuple, tuple] = {}
         # Self-collision is sought within this distance only: the closest pair of a robot's own links
-        # when it is nearer, else none (every own pair proven farther). Far beyond the self zone, so the
-        # decider always sees the pair it acts on, and its approach, before the zone.
-        self.self_horizon = max(SELF_HORIZON, 5.0 * cell.policy.self_d_max)
+        # when it is nearer, else none (every own pair proven farther).
+        self.self_horizon = self_horizon(cell.policy)
         for r in cell.robots:
             self.set_robot(r.id, r.program.waypoints[0].q)
 

@@ -7,7 +7,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from protocol.messages import Closest, Override
-from services.common.cell import Cell, PolicySpec
+from services.common.cell import Cell, PolicySpec, self_horizon
 from protocol.messages import Resume
 
 POLICIES = ("constant", "adaptive", "adaptive_paper")
@@ -245,8 +245,10 @@ class Decider:
         s_hold = s_clear = False
         s_ratio = 1.0
         if sp is not None:
-            # the override scales both links' motion: the pair's own closing speed is what it slows
+            # The override scales both links' motion: the pair's own closing speed is what it slows. The
+            # self zone is small, so it always grows by the pair's stopping distance at that speed.
             s_approach = sp.approach_speed > self.deadband
+            s_max = self.self_zone(msg.robot, max(sp.approach_speed, 0.0))
             s_hold = sp.distance <= s_min
             s_clear = sp.distance > s_min + min(self.spec.hysteresis, s_max - s_min) and not s_approach
             if s_approach and sp.distance < s_max:
@@ -340,6 +342,18 @@ class Decider:
             return []
         self._resumes.append(ident)
         return self.resume(msg.robot, now_ns)
+
+    def self_zone(self, robot: str, closing: float) -> float:
+        """Upper bound of the self-collision zone for a pair of the robot's own links closing at ``closing`` m/s.
+
+        self_d_max, or more: self_d_min plus what the pair closes while the loop reacts and the controller
+        takes the override down (reaction_time + self_slow_time) and while the robot brakes (jerk-limited
+        stopping distance). Without the time term the zone would shrink the override faster than a
+        controller can follow. Never beyond the engine's self horizon, where own pairs are not measured.
+        """
+        s, r = self.spec, self._robot(robot)
+        stop = braking_d_max(closing, r.brake_decel, r.brake_jerk, s.reaction_time + s.self_slow_time, 0.0, 0.0, math.inf)
+        return min(max(s.self_d_max, s.self_d_min + stop), self_horizon(s))
 
     def d_max_for(self, msg: Closest) -> float:
         """The warning zone's upper bound for this Closest under the decider's policy."""

@@ -27,6 +27,7 @@ def resolved(cell: Cell) -> dict:
                 "limits": r.limits,
                 "links": list(r.links),
                 "tool": None if r.tool is None else {"mesh": r.tool.mesh, "link": r.tool.link, "pose": r.tool.pose.tolist()},
+                "self_collision": {"check": r.self_check, "allowed": [list(p) for p in r.self_allowed]},
             }
         )
     obstacles = [
@@ -36,12 +37,33 @@ def resolved(cell: Cell) -> dict:
     return {"cell": cell.name, "robots": robots, "obstacles": obstacles}
 
 
+def contacts_at_start(cell: Cell, scene=None) -> list[str]:
+    """One line per robot that touches something (another body, or one of its own links) at its program's first
+    waypoint, naming the pair."""
+    from services.common.engine import Scene
+
+    scene = scene or Scene(cell)
+    for r in cell.robots:
+        scene.set_robot(r.id, r.program.waypoints[0].q)
+    out = []
+    for r in cell.robots:
+        res = scene.query(r.id)
+        for ln, pr in res.links.items():
+            if pr.distance == 0.0:
+                out.append(f"{r.id}:{ln} touches {pr.other} at the program's first waypoint")
+        if res.self_pair is not None and res.self_pair[1].distance == 0.0:
+            out.append(f"{r.id}:{res.self_pair[0]} touches its own {res.self_pair[1].other} at the program's first waypoint")
+    return out
+
+
 def run(args) -> int:
     try:
         cell = load_cell(args.cell)
     except CellError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    for line in contacts_at_start(cell):
+        print(f"warning: {args.cell}: {line}", file=sys.stderr)
     if args.json:
         print(json.dumps(resolved(cell), indent=2))
     else:
