@@ -95,6 +95,10 @@ def run(args) -> int:
     if args.json:
         print(json.dumps({"robots": results}, indent=2))
     else:
+        horizon = scene.self_horizon
         for rid, r in results.items():
             print(f"{rid}: {r['distance']:.6f} m  {r['link']} -> {r['other']}")
+            sp = r["self"]
+            own = f"{sp['distance']:.6f} m  {sp['link']} -> {sp['other']}" if sp else f"every pair beyond {horizon:g} m"
+            print(f"{rid} own links: {own}")
     return 0
