@@ -69,6 +69,16 @@ def viz_closest(cell: str) -> str:
     return f"{prefix(cell)}/viz/closest"
 
 
+def viz_bodies(cell: str) -> str:
+    """Recording-only topic: every body's mesh in its own frame (foxglove.SceneUpdate), once."""
+    return f"{prefix(cell)}/viz/bodies"
+
+
+def viz_transforms(cell: str) -> str:
+    """Recording-only topic: every body's frame in the cell frame at one joint cycle (foxglove.FrameTransforms)."""
+    return f"{prefix(cell)}/viz/transforms"
+
+
 def alive(cell: str, service: str, instance: str) -> str:
     return f"{prefix(cell)}/alive/{check_id('service', service)}/{check_id('instance', instance)}"
 
@@ -119,7 +129,36 @@ class Key:
     instance: str | None = None
 
 
-KINDS = ("joints", "distance", "closest", "override", "command", "resume", "obstacle_pose", "sim_truth", "viz_closest", "alive", "cell")
+KINDS = ("joints", "distance", "closest", "override", "command", "resume", "obstacle_pose", "sim_truth", "viz_closest", "viz_bodies",
+         "viz_transforms", "alive", "cell")
+
+
+# Key kind -> (who puts it, what it is): the README's key table is generated from this (protocol.describe).
+ABOUT: dict[str, tuple[str, str]] = {
+    "joints": ("gateway", "one robot's joints at one controller cycle"),
+    "distance": ("worker", "one shard's minimum distance of a robot's links at one cycle"),
+    "closest": ("aggregator", "a robot's closest link at one cycle, with the witness points' kinematics"),
+    "override": ("decider", "a robot's speed override (or HOLD) and why"),
+    "command": ("gateway", "what the gateway sent the controller for a robot and its answer"),
+    "resume": ("`cellguard resume`", "an operator's request to release a latched HOLD"),
+    "obstacle_pose": ("sim (scripted motion), any sensor or PLC", "a dynamic obstacle's pose"),
+    "sim_truth": ("sim `--truth`", "ground-truth joints at every simulator tick"),
+    "viz_closest": ("recorder, in the trace only", "each robot's closest segment as a 3D scene entity"),
+    "viz_bodies": ("recorder, in the trace only", "every body's mesh in its own frame, once"),
+    "viz_transforms": ("recorder, in the trace only", "every body's frame in the cell frame at one joint cycle"),
+    "alive": ("every service", "a liveliness token while the service runs"),
+    "cell": ("router `--cell`", "a queryable answering with the cell file and its meshes"),
+}
+
+# Placeholder ids that sample() puts in a key's variable chunks, and the names it shows them by.
+_SAMPLE = {"robot": "ROBOT", "shard": "SHARD", "obstacle": "OBSTACLE", "service": "SERVICE", "instance": "INSTANCE"}
+
+
+def pattern(kind: str) -> str:
+    """The layout of a kind's keys with its variable chunks named: "cellguard/<cell>/robot/<robot>/joints"."""
+    key = build(Key("CELL", kind, **_SAMPLE))
+    names = {v: f"<{k}>" for k, v in _SAMPLE.items()} | {"CELL": "<cell>"}
+    return "/".join(names.get(chunk, chunk) for chunk in key.split("/"))
 
 
 def parse(key: str) -> Key:
@@ -151,6 +190,10 @@ def parse(key: str) -> Key:
                 return Key(cell, "sim_truth")
             case ["viz", "closest"]:
                 return Key(cell, "viz_closest")
+            case ["viz", "bodies"]:
+                return Key(cell, "viz_bodies")
+            case ["viz", "transforms"]:
+                return Key(cell, "viz_transforms")
             case ["alive", service, instance]:
                 return Key(cell, "alive", service=check_id("service", service), instance=check_id("instance", instance))
             case ["cell"]:
@@ -181,6 +224,10 @@ def build(k: Key) -> str:
             return sim_truth(k.cell)
         case "viz_closest":
             return viz_closest(k.cell)
+        case "viz_bodies":
+            return viz_bodies(k.cell)
+        case "viz_transforms":
+            return viz_transforms(k.cell)
         case "alive":
             return alive(k.cell, k.service, k.instance)
         case "cell":

@@ -21,158 +21,164 @@ SCHEMA_VERSION = 3
 
 # The same name is used as the Zenoh encoding and the MCAP message encoding.
 ENCODING = "json"
+# The largest payload decode() reads: every message of a cell is a few kB (a report of 50 links ~3 kB);
+# anything bigger is refused before any parsing.
+MAX_PAYLOAD = 64 * 1024
 
 Vec3 = Annotated[tuple[float, float, float], msgspec.Meta(description="x, y, z in the cell frame, SI units")]
 Quat = Annotated[tuple[float, float, float, float], msgspec.Meta(description="unit quaternion x, y, z, w")]
 Ns = Annotated[int, msgspec.Meta(ge=0, description="integer nanoseconds")]
 Fraction = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
 Distance = Annotated[float, msgspec.Meta(ge=0.0, description="metres; 0 means contact")]
+Cycle = Annotated[int, msgspec.Meta(ge=0, description="the gateway's cycle: one per poll of the controller, the same for every robot")]
 
+
+def _doc(text: str) -> msgspec.Meta:
+    """A field's description: it goes into the type's JSON schema (MCAP channels, the README's tables)."""
+    return msgspec.Meta(description=text)
 
 
 class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
-    schema_version: int = SCHEMA_VERSION
-    cell: str
+    schema_version: Annotated[int, _doc("protocol.messages.SCHEMA_VERSION; another is refused")] = SCHEMA_VERSION
+    cell: Annotated[str, _doc("the cell's name (the <cell> of the key)")]
 
 
 class JointState(Message, frozen=True, kw_only=True):
     """One robot's joints at one gateway cycle."""
 
-    robot: str
-    cycle: Ns
-    stamp_ns: Ns  # controller time of the sample
-    received_ns: Ns  # gateway clock when the reply arrived
-    positions: tuple[float, ...]  # rad (or m for prismatic joints)
-    velocities: tuple[float, ...]  # rad/s
-    override: Fraction  # applied by the controller
-    state: str  # the controller's, one of protocol.ascii.STATES
+    robot: Annotated[str, _doc("the robot's id (the <robot> of the key)")]
+    cycle: Cycle
+    stamp_ns: Annotated[Ns, _doc("controller time of the sample, ns since the Unix epoch")]
+    received_ns: Annotated[Ns, _doc("gateway clock when the reply arrived, ns since the Unix epoch")]
+    positions: Annotated[tuple[float, ...], _doc("rad (m for prismatic joints), in the URDF's joint order")]
+    velocities: Annotated[tuple[float, ...], _doc("rad/s (m/s), same order")]
+    override: Annotated[Fraction, _doc("speed override the controller applies, 0..1")]
+    state: Annotated[str, _doc("the controller's: RUN, HOLD, STOPPING, DONE, IDLE or FAULT")]
 
 
 class ObstaclePose(Message, frozen=True, kw_only=True):
     """Pose of a dynamic obstacle in the cell frame."""
 
-    obstacle: str
-    stamp_ns: Ns
+    obstacle: Annotated[str, _doc("the obstacle's id (the <obstacle> of the key)")]
+    stamp_ns: Annotated[Ns, _doc("when the pose was valid, ns since the Unix epoch")]
     position: Vec3
     orientation: Quat = (0.0, 0.0, 0.0, 1.0)
-    velocity: Vec3 | None = None  # m/s, linear
+    velocity: Annotated[Vec3 | None, _doc("m/s, linear, in the cell frame")] = None
 
 
 class LinkDistance(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     distance: Distance
-    other: str
+    other: Annotated[str, _doc('the nearest other body: "obstacle:<id>" or "<robot>:<link>"')]
 
 
 class SelfPair(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """The closest pair of a robot's own links (self-collision), with both witness points' velocities."""
 
     distance: Distance
-    link: str
-    other: str  # "<robot>:<link>", the same robot
+    link: Annotated[str, _doc('the robot\'s link (or "tool") holding the minimum')]
+    other: Annotated[str, _doc('"<robot>:<link>", the same robot')]
     point: Vec3
     other_point: Vec3
-    point_velocity: Vec3
-    other_velocity: Vec3
-    approach_speed: float = 0.0  # m/s, positive when the two points close in (set by the aggregator)
+    point_velocity: Annotated[Vec3, _doc("m/s in the cell frame, of point moving with link")]
+    other_velocity: Annotated[Vec3, _doc("m/s in the cell frame, of other_point moving with other")]
+    approach_speed: Annotated[float, _doc("m/s, positive when the two points close in (set by the aggregator)")] = 0.0
 
 
 class DistanceReport(Message, frozen=True, kw_only=True):
     """A worker's minimum distance for its shard of a robot's links at one cycle."""
 
-    robot: str
-    shard: str
-    cycle: Ns
-    stamp_ns: Ns  # stamp of the joint states it used
+    robot: Annotated[str, _doc("the robot's id (the <robot> of the key)")]
+    shard: Annotated[str, _doc('"<k>of<n>": shard k (0-based) of the robot\'s links split n ways ("0of1": all)')]
+    cycle: Cycle
+    stamp_ns: Annotated[Ns, _doc("stamp of the joint states it used")]
     distance: Distance
-    link: str
-    other: str  # "obstacle:<id>" or "<robot>:<link>"
-    point: Vec3
-    other_point: Vec3
-    # m/s in the cell frame: ``point`` moving with ``link`` (from the joint velocities used), and
-    # ``other_point`` with ``other`` (another robot's point velocity, a dynamic obstacle's published
-    # velocity, zero for a static obstacle)
-    point_velocity: Vec3
-    other_velocity: Vec3
-    links: dict[str, LinkDistance]
-    compute_ns: Ns
-    skipped: Annotated[int, msgspec.Meta(ge=0)] = 0  # cycles dropped since the previous report
-    unknown: tuple[str, ...] = ()  # robots/obstacles with no recent data: the report is not safe
-    inputs: dict[str, int] = {}  # robot -> cycle of the joints used (another robot's may lag ours)
-    poses: dict[str, int] = {}  # dynamic obstacle -> stamp_ns of the pose used
-    self_pair: SelfPair | None = None  # own links within the self horizon, closest first
+    link: Annotated[str, _doc('the robot\'s link (or "tool") holding the minimum')]
+    other: Annotated[str, _doc('"obstacle:<id>" or "<robot>:<link>"')]
+    point: Annotated[Vec3, _doc("witness point on link, m in the cell frame")]
+    other_point: Annotated[Vec3, _doc("witness point on other, m in the cell frame")]
+    point_velocity: Annotated[Vec3, _doc("m/s in the cell frame: point moving with link (from the joint velocities used)")]
+    other_velocity: Annotated[Vec3, _doc("m/s in the cell frame: other_point moving with other (another robot's point "
+                                         "velocity, a dynamic obstacle's published velocity, zero for a static one)")]
+    links: Annotated[dict[str, LinkDistance], _doc("every link of the shard -> its own minimum")]
+    compute_ns: Annotated[Ns, _doc("time the distance query took, ns")]
+    skipped: Annotated[int, msgspec.Meta(ge=0, description="cycles dropped since the previous report")] = 0
+    unknown: Annotated[tuple[str, ...], _doc("robots/obstacles with no recent data: the report is not safe")] = ()
+    inputs: Annotated[dict[str, int], _doc("robot -> cycle of the joints used (another robot's may lag ours)")] = {}
+    poses: Annotated[dict[str, int], _doc("dynamic obstacle -> stamp_ns of the pose used")] = {}
+    self_pair: Annotated[SelfPair | None, _doc("own links within the self horizon, closest first")] = None
 
 
 class Closest(Message, frozen=True, kw_only=True):
     """The closest link of a robot at one cycle, with witness-point kinematics."""
 
-    robot: str
-    cycle: Ns
-    stamp_ns: Ns
+    robot: Annotated[str, _doc("the robot's id (the <robot> of the key)")]
+    cycle: Cycle
+    stamp_ns: Annotated[Ns, _doc("stamp of the joint states the distance is for")]
     distance: Distance
-    link: str
-    other: str
+    link: Annotated[str, _doc('the robot\'s link (or "tool") holding the minimum')]
+    other: Annotated[str, _doc('"obstacle:<id>" or "<robot>:<link>"')]
     point: Vec3
     other_point: Vec3
-    point_velocity: Vec3
-    other_velocity: Vec3
-    approach_speed: float  # m/s along the separation direction, positive when approaching
-    link_speed: Annotated[float, msgspec.Meta(ge=0.0)]
-    link_accel: float
-    link_jerk: float
-    complete: bool
-    missing: tuple[str, ...] = ()
-    self_pair: SelfPair | None = None
+    point_velocity: Annotated[Vec3, _doc("m/s in the cell frame")]
+    other_velocity: Annotated[Vec3, _doc("m/s in the cell frame")]
+    approach_speed: Annotated[float, _doc("m/s along the separation direction, positive when approaching")]
+    link_speed: Annotated[float, msgspec.Meta(ge=0.0, description="m/s of the witness point on link")]
+    link_accel: Annotated[float, _doc("m/s^2, change of link_speed since the robot's previous cycle")]
+    link_jerk: Annotated[float, _doc("m/s^3, change of link_accel since the previous cycle")]
+    complete: Annotated[bool, _doc("every shard reported; false: distance 0 and the robot is held")]
+    missing: Annotated[tuple[str, ...], _doc('shards that did not report in time, "unknown:<id>" for a body with no recent data')] = ()
+    self_pair: Annotated[SelfPair | None, _doc("the closest pair of the robot's own links, when within the self horizon")] = None
 
 
 class Override(Message, frozen=True, kw_only=True):
     """The decided speed override of a robot."""
 
-    robot: str
-    cycle: Ns
-    stamp_ns: Ns
-    value: Fraction
-    hold: bool
-    policy: str  # "constant" | "adaptive" | "adaptive_paper" | "off"
-    law: str
-    distance: Distance
-    d_min: Distance
-    d_max: Distance
-    approaching: bool
-    reason: str  # clear | warning | hold | receding | incomplete | stale | deadline | command
-    cause: str = ""  # the object of the pair acted on ("obstacle:<id>", "<robot>:<link>"), "" when none
+    robot: Annotated[str, _doc("the robot's id (the <robot> of the key)")]
+    cycle: Cycle
+    stamp_ns: Annotated[Ns, _doc("the decider's clock when it decided, ns since the Unix epoch")]
+    value: Annotated[Fraction, _doc("speed override 0..1 (0 with hold)")]
+    hold: Annotated[bool, _doc("the robot must stand (value 0)")]
+    policy: Annotated[str, _doc("constant | adaptive | adaptive_paper | off")]
+    law: Annotated[str, _doc("rate_independent | paper | linear")]
+    distance: Annotated[Distance, _doc("m, the distance decided on")]
+    d_min: Annotated[Distance, _doc("m, HOLD at or under it")]
+    d_max: Annotated[Distance, _doc("m, the zone's outer edge used: slowing starts under it")]
+    approaching: Annotated[bool, _doc("the pair closes in faster than the 1 mm/s deadband")]
+    reason: Annotated[str, _doc("clear | warning | hold | receding | incomplete | stale | deadline | command")]
+    cause: Annotated[str, _doc('the object of the pair acted on ("obstacle:<id>", "<robot>:<link>"), "" when none')] = ""
 
 
 class ControllerCommand(Message, frozen=True, kw_only=True):
     """What the gateway sent to the controller for a robot, why, and how the controller answered."""
 
-    robot: str
-    cycle: Ns  # gateway cycle in which it was sent
-    stamp_ns: Ns  # when it was sent
-    override_cycle: int  # cycle of the Override it carries, -1 when the gateway decided alone
-    value: Fraction  # override sent (0 with hold)
-    hold: bool
-    reason: str  # "override" | "deadline" | "reconnect" | ...
-    acked: bool
-    rtt_ns: Ns  # command sent -> acknowledgement received
-    latency_ns: Ns  # joints of override_cycle received -> command sent (0 when not applicable)
-    rejected: Annotated[int, msgspec.Meta(ge=0)] = 0  # overrides refused so far (out of range, stale, malformed)
+    robot: Annotated[str, _doc("the robot's id (the <robot> of the key)")]
+    cycle: Annotated[Cycle, _doc("gateway cycle in which it was sent")]
+    stamp_ns: Annotated[Ns, _doc("when it was sent")]
+    override_cycle: Annotated[int, _doc("cycle of the Override it carries, -1 when the gateway decided alone")]
+    value: Annotated[Fraction, _doc("override sent (0 with hold)")]
+    hold: Annotated[bool, _doc("a HOLD was sent")]
+    reason: Annotated[str, _doc("override | deadline | reconnect | ...")]
+    acked: Annotated[bool, _doc("the controller acknowledged it")]
+    rtt_ns: Annotated[Ns, _doc("command sent -> acknowledgement received")]
+    latency_ns: Annotated[Ns, _doc("joints of override_cycle received -> command sent (0 when not applicable)")]
+    rejected: Annotated[int, msgspec.Meta(ge=0, description="overrides refused so far (out of range, stale, malformed)")] = 0
 
 
 class Resume(Message, frozen=True, kw_only=True):
     """An operator's request to release a robot's latched HOLD."""
 
-    robot: str
-    stamp_ns: Ns  # when it was asked; with source, identifies one request across resends
-    source: str  # who asked, e.g. "cellguard-resume@host-1234"
+    robot: Annotated[str, _doc("the robot's id (the <robot> of the key)")]
+    stamp_ns: Annotated[Ns, _doc("when it was asked; with source, identifies one request across resends")]
+    source: Annotated[str, _doc('who asked, e.g. "cellguard-resume@host-1234"')]
 
 
 class SimTruth(Message, frozen=True, kw_only=True):
     """Ground-truth joints of every robot at the simulator's own tick."""
 
-    tick: Ns
-    stamp_ns: Ns
-    robots: dict[str, tuple[float, ...]]
-    obstacles: dict[str, tuple[float, ...]] = {}  # scripted obstacle -> x, y, z, qx, qy, qz, qw at the tick
+    tick: Annotated[int, msgspec.Meta(ge=0, description="the simulator's tick number")]
+    stamp_ns: Annotated[Ns, _doc("simulator time of the tick, ns since the Unix epoch")]
+    robots: Annotated[dict[str, tuple[float, ...]], _doc("robot -> joint positions, rad (m)")]
+    obstacles: Annotated[dict[str, tuple[float, ...]], _doc("scripted obstacle -> x, y, z, qx, qy, qz, qw at the tick")] = {}
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
@@ -189,6 +195,13 @@ TYPE_OF_KIND: dict[str, type[Message]] = {
     "command": ControllerCommand,
     "resume": Resume,
     "sim_truth": SimTruth,
+}
+
+# Key kinds whose payload is one of Foxglove's well-known schemas (JSON): the 3D view, in traces only.
+FOXGLOVE_OF_KIND: dict[str, str] = {
+    "viz_closest": "foxglove.SceneUpdate",
+    "viz_bodies": "foxglove.SceneUpdate",
+    "viz_transforms": "foxglove.FrameTransforms",
 }
 
 _encoder = msgspec.json.Encoder()
@@ -255,6 +268,8 @@ def decode(payload: bytes | bytearray | memoryview | str, cls: type[Message]) ->
         raise ProtocolError(f"{cls!r} is not a cellguard message type")
     if isinstance(payload, str):
         payload = payload.encode("utf-8", "replace")
+    if len(payload) > MAX_PAYLOAD:
+        raise ProtocolError(f"{cls.__name__}: payload of {len(payload)} bytes, more than the {MAX_PAYLOAD} a message may have")
     try:
         msg = decoder.decode(payload)
     except msgspec.ValidationError as exc:

@@ -42,6 +42,10 @@ def test_every_key_round_trips(cell, robot, shard, obstacle, service, inst):
         keys.sim_truth(cell),
         keys.alive(cell, service, inst),
         keys.cell_description(cell),
+        keys.resume(cell, robot),
+        keys.viz_closest(cell),
+        keys.viz_bodies(cell),
+        keys.viz_transforms(cell),
     ]
     for k in built:
         parsed = keys.parse(k)

@@ -24,7 +24,7 @@ from mcap.writer import CompressionType, Writer
 
 from protocol import keys
 from protocol.errors import ProtocolError
-from protocol.messages import ENCODING, SCHEMA_VERSION, TYPE_OF_KIND, decode, json_schema
+from protocol.messages import ENCODING, FOXGLOVE_OF_KIND, SCHEMA_VERSION, TYPE_OF_KIND, decode, json_schema
 
 # NOTES.md: zstd 64 KiB chunks gave the best size and read speed.
 CHUNK_SIZE = 64 * 1024
@@ -256,7 +256,7 @@ def make_provenance(cell, argv: Iterable[str], host: str, started_ns: int) -> Pr
 # ----------------------------------------------------------------------------- 3D view
 
 # A channel of the trace only, never a Zenoh key: replay leaves kind "viz" out.
-SCENE_UPDATE = "foxglove.SceneUpdate"
+SCENE_UPDATE = FOXGLOVE_OF_KIND["viz_closest"]
 VIZ_LIFETIME_NS = 500_000_000  # a segment no newer Closest replaces fades after this
 
 
@@ -267,7 +267,7 @@ def viz_topic(cell: str) -> str:
 # The cell's bodies, also channels of the trace only (kind "viz"): their meshes once, as a
 # foxglove.SceneUpdate with one entity per body in the body's own frame, and every joint cycle a
 # foxglove.FrameTransforms that puts each body's frame in the "cell" frame (Foxglove moves the meshes).
-FRAME_TRANSFORMS = "foxglove.FrameTransforms"
+FRAME_TRANSFORMS = FOXGLOVE_OF_KIND["viz_transforms"]
 CELL_FRAME = "cell"
 SCENE_MAX_TRIANGLES = 20_000  # a body with more is decimated for the scene (the JSON would pass ~1 MB a body)
 PENDING_CYCLES = 64  # joint cycles waiting for their other robots' joints, at most
@@ -275,12 +275,12 @@ PENDING_CYCLES = 64  # joint cycles waiting for their other robots' joints, at m
 
 def viz_bodies_topic(cell: str) -> str:
     """The SceneUpdate with every body's mesh, written once per trace."""
-    return f"{keys.prefix(cell)}/viz/bodies"
+    return keys.viz_bodies(cell)
 
 
 def viz_transforms_topic(cell: str) -> str:
     """The FrameTransforms of every joint cycle: each body's frame in the cell frame."""
-    return f"{keys.prefix(cell)}/viz/transforms"
+    return keys.viz_transforms(cell)
 
 
 def body_frame(body: str) -> str:
