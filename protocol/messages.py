@@ -16,7 +16,8 @@ from protocol.errors import ProtocolError
 #       joints it measured with), so the aggregator needs no joint states.
 #   3 - self-collision: DistanceReport and Closest carry the robot's closest pair of its own links
 #       (``self_pair``, None when every own pair is beyond the engine's self horizon); Override
-#       names the pair it acted on (``cause``).
+#       names the pair it acted on (``cause``); DistanceReport and Closest carry the robot's joint
+#       positions (``positions``: where it is along its program, for yielding).
 SCHEMA_VERSION = 3
 
 # The same name is used as the Zenoh encoding and the MCAP message encoding.
@@ -106,6 +107,7 @@ class DistanceReport(Message, frozen=True, kw_only=True):
     inputs: Annotated[dict[str, int], _doc("robot -> cycle of the joints used (another robot's may lag ours)")] = {}
     poses: Annotated[dict[str, int], _doc("dynamic obstacle -> stamp_ns of the pose used")] = {}
     self_pair: Annotated[SelfPair | None, _doc("own links within the self horizon, closest first")] = None
+    positions: Annotated[tuple[float, ...], _doc("the robot's own joint positions it measured with, rad (m for prismatic)")] = ()
 
 
 class Closest(Message, frozen=True, kw_only=True):
@@ -128,6 +130,7 @@ class Closest(Message, frozen=True, kw_only=True):
     complete: Annotated[bool, _doc("every shard reported; false: distance 0 and the robot is held")]
     missing: Annotated[tuple[str, ...], _doc('shards that did not report in time, "unknown:<id>" for a body with no recent data')] = ()
     self_pair: Annotated[SelfPair | None, _doc("the closest pair of the robot's own links, when within the self horizon")] = None
+    positions: Annotated[tuple[float, ...], _doc("the robot's joint positions of this cycle (where it is along its program)")] = ()
 
 
 class Override(Message, frozen=True, kw_only=True):

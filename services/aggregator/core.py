@@ -154,6 +154,7 @@ class Aggregator:
             other=best.other, point=best.point, other_point=best.other_point, point_velocity=_t(vp),
             other_velocity=_t(vq), approach_speed=approach, link_speed=speed, link_accel=accel if math.isfinite(accel) else 0.0,
             link_jerk=jerk if math.isfinite(jerk) else 0.0, complete=True, missing=(), self_pair=_self_pair(c.reports.values()),
+            positions=best.positions,
         )
 
 

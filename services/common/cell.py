@@ -64,6 +64,7 @@ class RobotSpec:
     program: Program
     self_check: bool = True  # distances between the robot's own links (see RobotModel.self_pairs)
     self_allowed: tuple[tuple[str, str], ...] = ()  # own link pairs never checked (like MoveIt's disabled collisions)
+    priority: int | None = None  # who goes first where paths meet: lower first; None: the robot's place in the cell
 
     @property
     def joint_names(self) -> list[str]:
@@ -402,7 +403,7 @@ def _urdf_joints(urdf_path: str):
 
 
 def _robot(doc: _Doc, v: Any, path: str, base_dir: Path, load_joints) -> RobotSpec:
-    d = doc.mapping(v, path, {"id", "urdf", "program"}, {"base", "geometry", "tool", "braking", "self_collision", "description"})
+    d = doc.mapping(v, path, {"id", "urdf", "program"}, {"base", "geometry", "tool", "braking", "self_collision", "priority", "description"})
     rid = doc.ident(d["id"], _join(path, "id"), "robot")
     if rid == "obstacle":
         doc.fail(_join(path, "id"), "'obstacle' is reserved (other objects are named obstacle:<id>)")
@@ -447,7 +448,8 @@ def _robot(doc: _Doc, v: Any, path: str, base_dir: Path, load_joints) -> RobotSp
         if pair[0] == pair[1]:
             doc.fail(pp, f"a link is not paired with itself ({pair[0]!r})")
         allowed.append((str(pair[0]), str(pair[1])))
-    return RobotSpec(rid, urdf, base, geometry, tuple(joints), links, tool, decel, jerk, program, check, tuple(allowed))
+    priority = None if d.get("priority") is None else doc.integer(d["priority"], _join(path, "priority"), lo=0)
+    return RobotSpec(rid, urdf, base, geometry, tuple(joints), links, tool, decel, jerk, program, check, tuple(allowed), priority)
 
 
 def _program(doc: _Doc, v: Any, path: str, joints: list[JointSpec]) -> Program:

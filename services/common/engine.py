@@ -159,7 +159,8 @@ class Body:
         self.hull_v = np.ascontiguousarray(hull.vertices, dtype=np.float64)
         # A closed mesh bounds a solid: a body inside it touches it (see Scene._inside). Hull face planes
         # (n . x <= d) give the first, cheap test of a point against it.
-        self.solid = bool(src is None and mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
+        with np.errstate(invalid="ignore", divide="ignore"):  # trimesh's mass properties of a flat part divide by 0
+            self.solid = bool(src is None and mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
         self.anchor = v[0].copy()
         self.hull_n = np.ascontiguousarray(hull.face_normals, dtype=np.float64)
         self.hull_d = np.einsum("ij,ij->i", self.hull_n, hull.triangles[:, 0, :])

@@ -33,7 +33,7 @@ class RobotState:
     robot: str
     value: float
     hold: bool
-    hold_kind: str | None  # None | "distance" (the d <= d_min latch) | "fault" (bad or missing data)
+    hold_kind: str | None  # None | "distance" (the d <= d_min latch) | "fault" (bad or missing data) | "yield"
     reason: str
     cycle: int
     distance: float
@@ -116,6 +116,35 @@ def zone_ratio(d: float, d_min: float, d_max: float) -> float:
     return min(max((d - d_min) / (d_max - d_min), 0.0), 1.0)
 
 
+def explain(reason: str, cause: str, hold: bool) -> str:
+    """Why a robot moves as it does, in words, from an Override's reason and cause: "yielding to ur10",
+    "blocked by obstacle:block", "slowed by ur10:wrist_3_link", ..."""
+    if reason == "yield":
+        return f"yielding to {cause}"
+    if reason == "hold" and cause:
+        return f"blocked by {cause}"
+    if reason == "warning" and cause:
+        return f"slowed by {cause}"
+    if reason in ("incomplete", "stale", "deadline"):
+        return f"held: {reason} data"
+    return reason
+
+
+_COORDINATORS: dict = {}
+
+
+def coordinator_for(cell: Cell):
+    """The cell's Coordinator (its path conflicts take seconds to compute: once per cell and process). Its
+    progress state is reset, so every decider of the cell starts from the programs' beginnings."""
+    from services.decider.coordination import Coordinator
+
+    key = (cell.name, cell.path, cell.source)
+    c = _COORDINATORS.get(key)
+    if c is None:
+        c = _COORDINATORS[key] = Coordinator(cell)
+    return c.fresh()
+
+
 def _finite_closest(msg: Closest) -> bool:
     nums = (msg.distance, msg.approach_speed, msg.link_speed, msg.link_accel, msg.link_jerk,
             *msg.point, *msg.other_point, *msg.point_velocity, *msg.other_velocity)
@@ -157,7 +186,7 @@ class Decider:
     def __init__(self, cell: Cell, policy: str | None = None, law: str | None = None, *, approach: str = "own",
                  deadband: float = DEADBAND, deadline_s: float | None = None, max_age_s: float | None = None,
                  start_ns: int | None = None, restart_value: float = RESTART_VALUE,
-                 start_value: float | None = None, linear_rate: float = LINEAR_RATE):
+                 start_value: float | None = None, linear_rate: float = LINEAR_RATE, coordinate: bool = True):
         self.cell = cell
         self.spec: PolicySpec = cell.policy
         self.policy = policy or cell.policy.kind
@@ -193,6 +222,8 @@ class Decider:
         self._robots = {r.id: _Robot(r.id, r.brake_decel, r.brake_jerk, v0, d_max=self.spec.d_max) for r in cell.robots}
         self.start_ns = start_ns
         self._resumes: deque[tuple[str, str, int]] = deque(maxlen=_RESUME_MEMORY)
+        # robots that share space yield before they meet (see coordination.py); one robot has no one to wait for
+        self.coordinator = coordinator_for(cell) if coordinate and len(cell.robots) > 1 else None
 
     # --- public steps ------------------------------------------------------------
 
@@ -262,6 +293,18 @@ class Decider:
         r.d_min = d_min
         zone = "receding" if d < d_max else "clear"
         below = d <= d_min or s_hold
+        wait_for = None
+        if self.coordinator is not None:
+            if msg.positions:
+                self.coordinator.observe(msg.robot, msg.positions)
+            wait_for = self.coordinator.yield_to(msg.robot)
+        if r.hold_kind == "yield":
+            if wait_for is not None and not below:
+                r.value, r.cause = 0.0, wait_for
+                return [self._emit(r, "yield", now_ns)]
+            # the other has passed (or a distance hold takes over): restart low, the law below may lower it more
+            r.hold_kind, r.warning_ratio = None, None
+            r.value = self.restart_value
 
         if r.hold_kind is not None:
             r.warning_ratio = None
@@ -291,6 +334,10 @@ class Decider:
             r.value = 0.0
             r.warning_ratio = None
             return [self._emit(r, "hold", now_ns)]
+        if wait_for is not None:
+            # its next stretch meets the remaining path of a robot that goes first: wait outside, clear of it
+            r.hold_kind, r.value, r.warning_ratio, r.cause = "yield", 0.0, None, wait_for
+            return [self._emit(r, "yield", now_ns)]
         ratio = min(zone_ratio(d, d_min, d_max) if approaching and d < d_max else 1.0, s_ratio)
         if ratio < 1.0:
             r.value = self._reduce(r.value, ratio, dt, r.warning_ratio)

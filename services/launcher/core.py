@@ -9,6 +9,8 @@ import numpy as np
 
 from protocol.messages import Closest, ControllerCommand, JointState, Override, SimTruth
 from services.common.cell import Cell, quat_matrix
+from services.common.program import trajectory
+from services.decider.core import explain
 
 
 @dataclass
@@ -23,7 +25,11 @@ class RobotStatus:
     reason: str = ""
     run_ns: int | None = None  # controller time it first ran
     done_ns: int | None = None  # controller time it finished
-
+    cause: str = ""
+    last_stamp_ns: int | None = None  # the newest joint state's controller stamp
+    held_ns: int = 0  # controller time stopped or stopping, program running
+    slowed_ns: int = 0  # controller time running below 100 %
+    holds_why: dict = field(default_factory=dict)  # explanation -> Overrides that held for it
 
 @dataclass
 class RunLog:
@@ -55,6 +61,13 @@ class RunLog:
         if len(self.received) > 4096:
             for c in sorted(self.received)[:1024]:
                 del self.received[c]
+        if r.last_stamp_ns is not None and r.run_ns is not None and r.done_ns is None and m.stamp_ns > r.last_stamp_ns:
+            dt = m.stamp_ns - r.last_stamp_ns
+            if r.state in ("HOLD", "STOPPING"):
+                r.held_ns += dt
+            elif r.override_applied is not None and r.override_applied < 0.999:
+                r.slowed_ns += dt
+        r.last_stamp_ns = m.stamp_ns if r.last_stamp_ns is None else max(r.last_stamp_ns, m.stamp_ns)
         r.state, r.override_applied = m.state, m.override
         if m.state == "RUN" and r.run_ns is None:
             r.run_ns = m.stamp_ns
@@ -70,7 +83,10 @@ class RunLog:
             self.latencies_ns.append(arrival_ns - got)
         if m.hold and not r.hold:
             r.holds += 1
-        r.hold, r.decided, r.reason = m.hold, m.value, m.reason
+        if m.hold and r.run_ns is not None and r.done_ns is None:
+            why = explain(m.reason, m.cause, m.hold)
+            r.holds_why[why] = r.holds_why.get(why, 0) + 1
+        r.hold, r.decided, r.reason, r.cause = m.hold, m.value, m.reason, m.cause
         r.min_override = min(r.min_override, m.value)
 
     def on_command(self, m: ControllerCommand) -> None:
@@ -102,7 +118,8 @@ class RunLog:
         for rid, r in self.robots.items():
             d = "   -   " if r.distance is None else f"{r.distance:6.3f}m"
             ov = "  -  " if r.decided is None else f"{100 * r.decided:5.1f}%"
-            parts.append(f"{rid}: d {d} ovr {ov} {'HOLD' if r.hold else r.state:8s}")
+            why = f" ({explain(r.reason, r.cause, r.hold)})" if r.hold or r.reason in ("yield", "warning") else ""
+            parts.append(f"{rid}: d {d} ovr {ov} {'HOLD' if r.hold else r.state:8s}{why}")
         return f"cycle {self.last_cycle if self.last_cycle is not None else '-':>6} | " + " | ".join(parts)
 
     def summary(self, policy: str, avoidance: bool, true_min: dict[str, float], self_min: dict[str, float] | None = None,
@@ -117,6 +134,11 @@ class RunLog:
                 "holds": r.holds,
                 "finished": r.done_ns is not None,
                 "program_time_s": None if r.done_ns is None or r.run_ns is None else (r.done_ns - r.run_ns) / 1e9,
+                "nominal_time_s": trajectory(self.cell.robot(rid)).duration,
+                "held_s": r.held_ns / 1e9,
+                "slowed_s": r.slowed_ns / 1e9,
+                "holds_why": dict(sorted(r.holds_why.items(), key=lambda kv: -kv[1])),
+                "waiting": None if r.done_ns is not None or not r.hold else explain(r.reason, r.cause, r.hold),
             }
         return {
             "cell": self.cell.name,

@@ -274,5 +274,9 @@ def _print_summary(s: dict, out) -> None:
         d = "n/a" if r["min_true_distance"] is None else f"{r['min_true_distance']:.4f} m"
         if r["min_self_distance"] is not None:
             d += f" (own links {r['min_self_distance']:.4f} m)"
-        t = "not finished" if not r["finished"] else f"finished in {r['program_time_s']:.2f} s"
+        t = (f"not finished ({r['waiting']})" if r["waiting"] else "not finished") if not r["finished"] else \
+            f"finished in {r['program_time_s']:.2f} s (alone at full speed {r['nominal_time_s']:.2f} s)"
+        t += f", held {r['held_s']:.2f} s, slowed {r['slowed_s']:.2f} s"
+        if r["holds_why"]:
+            t += ", held for: " + ", ".join(r["holds_why"])
         print(f"  {rid}: true min distance {d}, min override {100 * r['min_override']:.1f} %, holds {r['holds']}, {t}", file=out)

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field, replace
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import TYPE_OF_KIND, decode
+from services.decider.core import explain
 
 STALE_NS = 500_000_000  # data older than this is shown as stale
 RATE_WINDOW_NS = 1_000_000_000
@@ -36,6 +37,7 @@ class RobotView:
     value: float | None = None  # decided override
     hold: bool | None = None
     reason: str | None = None
+    cause: str | None = None
     d_min: float | None = None
     d_max: float | None = None
     override_cycle: int | None = None
@@ -157,7 +159,7 @@ class MonitorState:
         elif k.kind == "override":
             seen = r.joint_arrivals.get(msg.cycle)
             loop = now_ns - seen if seen is not None else v.loop_ns
-            r.view = replace(v, value=msg.value, hold=msg.hold, reason=msg.reason, d_min=msg.d_min, d_max=msg.d_max,
+            r.view = replace(v, value=msg.value, hold=msg.hold, reason=msg.reason, cause=msg.cause, d_min=msg.d_min, d_max=msg.d_max,
                              override_cycle=msg.cycle, override_ns=now_ns, loop_ns=loop)
         elif k.kind == "command":
             r.view = replace(v, command_value=msg.value, command_hold=msg.hold, command_reason=msg.reason,
@@ -232,7 +234,7 @@ def _row(v: RobotView, now_ns: int) -> tuple[str, ...]:
     if v.value is None:
         decided = "-"
     else:
-        decided = ("HOLD" if v.hold else _pct(v.value)) + f" {v.reason}"
+        decided = ("HOLD" if v.hold else _pct(v.value)) + f" {explain(v.reason or '', v.cause or '', v.hold)}"
         if (old := _age(v.override_ns, now_ns)) is not None:
             decided += f" ({old})"
     dmax = "-" if v.d_max is None else f"{v.d_max:.2f}"

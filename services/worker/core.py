@@ -187,6 +187,7 @@ class Worker:
             inputs=inputs,
             poses=poses,
             self_pair=self._self_pair(used[self.robot], res.self_pair),
+            positions=tuple(own.positions),
         )
 
     def _self_pair(self, js: JointState, found) -> SelfPair | None:
