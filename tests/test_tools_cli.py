@@ -127,3 +127,16 @@ def test_distance_bad_obstacle_flag():
     assert out.returncode == 2 and "expected 3" in out.stderr
     out = cellguard("distance", PANEL, "--obstacle", "nope=1,2,3", "--json")
     assert out.returncode == 2 and "no obstacle 'nope'" in out.stderr
+
+
+def test_safety_cost_counts_held_and_slowed_controller_time_while_the_program_runs():
+    from services.launcher.core import SafetyCost
+
+    c = SafetyCost()
+    ms = 1_000_000
+    for t, state, ov in [(0, "HOLD", 0.0), (10, "RUN", 1.0), (20, "RUN", 0.5), (30, "STOPPING", 0.2), (40, "HOLD", 0.0),
+                         (60, "RUN", 0.1), (70, "RUN", 1.0), (80, "DONE", 1.0), (90, "DONE", 1.0), (85, "RUN", 0.0)]:
+        c.add(t * ms, state, ov)
+    assert c.program_s == pytest.approx(0.070)
+    assert c.held_ns == 30 * ms  # STOPPING 30-40, HOLD 40-60; nothing before it ran or after DONE
+    assert c.slowed_ns == 20 * ms  # 20-30 at 50 %, 60-70 at 10 %

@@ -14,6 +14,38 @@ from services.decider.core import explain
 
 
 @dataclass
+class SafetyCost:
+    """What avoidance cost one robot, folded from its joint states in stamp order: controller time held (stopped
+    or stopping) and slowed (running below 100 %) while its program ran, and the program's time."""
+
+    run_ns: int | None = None  # controller time it first ran
+    done_ns: int | None = None  # controller time it finished
+    held_ns: int = 0
+    slowed_ns: int = 0
+    _last: tuple | None = None  # (stamp, state, override) of the newest joint state
+
+    def add(self, stamp_ns: int, state: str, override: float) -> None:
+        last = self._last
+        if last is not None and stamp_ns <= last[0]:
+            return
+        if last is not None and self.run_ns is not None and self.done_ns is None:
+            dt = stamp_ns - last[0]
+            if last[1] in ("HOLD", "STOPPING"):
+                self.held_ns += dt
+            elif last[2] < 0.999:
+                self.slowed_ns += dt
+        if state == "RUN" and self.run_ns is None:
+            self.run_ns = stamp_ns
+        if state == "DONE" and self.done_ns is None:
+            self.done_ns = stamp_ns
+        self._last = (stamp_ns, state, override)
+
+    @property
+    def program_s(self) -> float | None:
+        return None if self.done_ns is None or self.run_ns is None else (self.done_ns - self.run_ns) / 1e9
+
+
+@dataclass
 class RobotStatus:
     state: str = "?"
     override_applied: float | None = None
@@ -23,12 +55,8 @@ class RobotStatus:
     holds: int = 0
     min_override: float = 1.0
     reason: str = ""
-    run_ns: int | None = None  # controller time it first ran
-    done_ns: int | None = None  # controller time it finished
     cause: str = ""
-    last_stamp_ns: int | None = None  # the newest joint state's controller stamp
-    held_ns: int = 0  # controller time stopped or stopping, program running
-    slowed_ns: int = 0  # controller time running below 100 %
+    cost: SafetyCost = field(default_factory=SafetyCost)
     holds_why: dict = field(default_factory=dict)  # explanation -> Overrides that held for it
 
 @dataclass
@@ -61,18 +89,8 @@ class RunLog:
         if len(self.received) > 4096:
             for c in sorted(self.received)[:1024]:
                 del self.received[c]
-        if r.last_stamp_ns is not None and r.run_ns is not None and r.done_ns is None and m.stamp_ns > r.last_stamp_ns:
-            dt = m.stamp_ns - r.last_stamp_ns
-            if r.state in ("HOLD", "STOPPING"):
-                r.held_ns += dt
-            elif r.override_applied is not None and r.override_applied < 0.999:
-                r.slowed_ns += dt
-        r.last_stamp_ns = m.stamp_ns if r.last_stamp_ns is None else max(r.last_stamp_ns, m.stamp_ns)
+        r.cost.add(m.stamp_ns, m.state, m.override)
         r.state, r.override_applied = m.state, m.override
-        if m.state == "RUN" and r.run_ns is None:
-            r.run_ns = m.stamp_ns
-        if m.state == "DONE" and r.done_ns is None:
-            r.done_ns = m.stamp_ns
 
     def on_override(self, m: Override, arrival_ns: int | None = None) -> None:
         r = self.robots.get(m.robot)
@@ -83,7 +101,7 @@ class RunLog:
             self.latencies_ns.append(arrival_ns - got)
         if m.hold and not r.hold:
             r.holds += 1
-        if m.hold and r.run_ns is not None and r.done_ns is None:
+        if m.hold and r.cost.run_ns is not None and r.cost.done_ns is None:
             why = explain(m.reason, m.cause, m.hold)
             r.holds_why[why] = r.holds_why.get(why, 0) + 1
         r.hold, r.decided, r.reason, r.cause = m.hold, m.value, m.reason, m.cause
@@ -111,7 +129,7 @@ class RunLog:
         return sum(max(b - a - 1, 0) for a, b in zip(t, t[1:]))
 
     def finished(self) -> bool:
-        return all(r.done_ns is not None for r in self.robots.values())
+        return all(r.cost.done_ns is not None for r in self.robots.values())
 
     def status_line(self) -> str:
         parts = []
@@ -132,13 +150,13 @@ class RunLog:
                 "min_self_distance": _finite((self_min or {}).get(rid)),
                 "min_override": r.min_override if avoidance else 1.0,
                 "holds": r.holds,
-                "finished": r.done_ns is not None,
-                "program_time_s": None if r.done_ns is None or r.run_ns is None else (r.done_ns - r.run_ns) / 1e9,
+                "finished": r.cost.done_ns is not None,
+                "program_time_s": r.cost.program_s,
                 "nominal_time_s": trajectory(self.cell.robot(rid)).duration,
-                "held_s": r.held_ns / 1e9,
-                "slowed_s": r.slowed_ns / 1e9,
+                "held_s": r.cost.held_ns / 1e9,
+                "slowed_s": r.cost.slowed_ns / 1e9,
                 "holds_why": dict(sorted(r.holds_why.items(), key=lambda kv: -kv[1])),
-                "waiting": None if r.done_ns is not None or not r.hold else explain(r.reason, r.cause, r.hold),
+                "waiting": None if r.cost.done_ns is not None or not r.hold else explain(r.reason, r.cause, r.hold),
             }
         return {
             "cell": self.cell.name,

@@ -19,7 +19,10 @@ def series(path: str) -> dict:
     from protocol.messages import Closest, JointState, Override, decode
     from services.recorder.core import read_messages
 
-    out: dict = defaultdict(lambda: {"closest": [], "override": [], "applied": []})
+    from services.launcher.core import SafetyCost
+
+    out: dict = defaultdict(lambda: {"closest": [], "override": [], "applied": [], "cost": SafetyCost()})
+    joints = defaultdict(list)
     cell = None
     for _schema, channel, message in read_messages(path):
         data = message.data
@@ -33,6 +36,8 @@ def series(path: str) -> dict:
                 m = decode(data, Closest)
                 if m.complete:
                     out[m.robot]["closest"].append((m.stamp_ns, m.distance))
+                    if m.self_pair is not None:
+                        out[m.robot].setdefault("own", []).append((m.stamp_ns, m.self_pair.distance))
                 else:
                     out[m.robot].setdefault("incomplete", []).append(m.stamp_ns)
             elif k.kind == "override":
@@ -41,9 +46,33 @@ def series(path: str) -> dict:
             elif k.kind == "joints":
                 m = decode(data, JointState)
                 out[m.robot]["applied"].append((m.stamp_ns, m.override))
+                joints[m.robot].append((m.stamp_ns, m.state, m.override))
         except ProtocolError:
             continue
+    for rid, js in joints.items():
+        for j in sorted(js):
+            out[rid]["cost"].add(*j)
+    nominal = {}
+    try:
+        from services.common.program import trajectory
+        from services.recorder.core import trace_cell
+
+        tc = trace_cell(path)
+        nominal = {r.id: trajectory(r).duration for r in tc.robots} if tc is not None else {}
+    except Exception:  # a trace without its cell: no time alone to compare with
+        nominal = {}
+    for rid, r in out.items():
+        r["nominal_s"] = nominal.get(rid)
     return {"cell": cell, "robots": dict(out)}
+
+
+def cost_text(r: dict) -> str:
+    """The cost of safety in one line: program time against the time alone at full speed, time held and slowed."""
+    c = r["cost"]
+    prog = "not finished" if c.program_s is None else f"program {c.program_s:.2f} s"
+    if r.get("nominal_s") is not None:
+        prog += f" (alone at full speed {r['nominal_s']:.2f} s)"
+    return f"{prog}, held {c.held_ns / 1e9:.2f} s, slowed {c.slowed_ns / 1e9:.2f} s"
 
 
 def plot(path: str, folder: str) -> list[str]:
@@ -56,7 +85,7 @@ def plot(path: str, folder: str) -> list[str]:
     robots = data["robots"]
     if not robots:
         raise ValueError(f"{path}: no closest, override or joints messages to plot")
-    t0 = min(s[0][0] for r in robots.values() for k, s in r.items() if s and k != "incomplete")
+    t0 = min(s[0][0] for r in robots.values() for k, s in r.items() if k in ("closest", "override", "applied") and s)
     Path(folder).mkdir(parents=True, exist_ok=True)
     files = []
     for rid, r in sorted(robots.items()):
@@ -64,6 +93,9 @@ def plot(path: str, folder: str) -> list[str]:
         if r["closest"]:
             t, d = zip(*r["closest"])
             ax1.plot([(x - t0) / 1e9 for x in t], d, label="minimum distance", color="tab:blue")
+        if r.get("own"):
+            t, d = zip(*r["own"])
+            ax1.plot([(x - t0) / 1e9 for x in t], d, ".", markersize=2, label="closest pair of its own links", color="tab:purple")
         if r.get("incomplete"):
             ax1.plot([(x - t0) / 1e9 for x in r["incomplete"]], [0.0] * len(r["incomplete"]), "x", color="tab:red", markersize=3,
                      label="incomplete cycle (held)")
@@ -77,7 +109,7 @@ def plot(path: str, folder: str) -> list[str]:
             t, a = zip(*r["applied"])
             ax2.plot([(x - t0) / 1e9 for x in t], [100 * x for x in a], label="applied by the controller", color="tab:orange", alpha=0.7)
         ax1.set_ylabel("distance [m]")
-        ax1.set_title(f"{data['cell']}: {rid}")
+        ax1.set_title(f"{data['cell']}: {rid}\n{cost_text(r)}", fontsize=10)
         ax1.legend(loc="upper right")
         ax1.grid(True, alpha=0.3)
         ax2.set_ylabel("speed override [%]")
