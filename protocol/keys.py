@@ -79,6 +79,11 @@ def viz_transforms(cell: str) -> str:
     return f"{prefix(cell)}/viz/transforms"
 
 
+def viz_log(cell: str) -> str:
+    """Live-view-only topic of `cellguard foxglove`: holds, releases and controller state changes (foxglove.Log)."""
+    return f"{prefix(cell)}/viz/log"
+
+
 def alive(cell: str, service: str, instance: str) -> str:
     return f"{prefix(cell)}/alive/{check_id('service', service)}/{check_id('instance', instance)}"
 
@@ -130,7 +135,7 @@ class Key:
 
 
 KINDS = ("joints", "distance", "closest", "override", "command", "resume", "obstacle_pose", "sim_truth", "viz_closest", "viz_bodies",
-         "viz_transforms", "alive", "cell")
+         "viz_transforms", "viz_log", "alive", "cell")
 
 
 # Key kind -> (who puts it, what it is): the README's key table is generated from this (protocol.describe).
@@ -143,9 +148,11 @@ ABOUT: dict[str, tuple[str, str]] = {
     "resume": ("`cellguard resume`", "an operator's request to release a latched HOLD"),
     "obstacle_pose": ("sim (scripted motion), any sensor or PLC", "a dynamic obstacle's pose"),
     "sim_truth": ("sim `--truth`", "ground-truth joints at every simulator tick"),
-    "viz_closest": ("recorder, in the trace only", "each robot's closest segment as a 3D scene entity"),
-    "viz_bodies": ("recorder, in the trace only", "every body's mesh in its own frame, once"),
-    "viz_transforms": ("recorder, in the trace only", "every body's frame in the cell frame at one joint cycle"),
+    "viz_closest": ("recorder (trace), `cellguard foxglove` (live); never on Zenoh", "each robot's closest segment as a 3D scene entity"),
+    "viz_bodies": ("recorder (trace), `cellguard foxglove` (live); never on Zenoh", "every body's mesh in its own frame"),
+    "viz_transforms": ("recorder (trace), `cellguard foxglove` (live); never on Zenoh",
+                       "every body's frame in the cell frame at one joint cycle"),
+    "viz_log": ("`cellguard foxglove` (live); never on Zenoh", "holds, releases and controller state changes as log lines"),
     "alive": ("every service", "a liveliness token while the service runs"),
     "cell": ("router `--cell`", "a queryable answering with the cell file and its meshes"),
 }
@@ -194,6 +201,8 @@ def parse(key: str) -> Key:
                 return Key(cell, "viz_bodies")
             case ["viz", "transforms"]:
                 return Key(cell, "viz_transforms")
+            case ["viz", "log"]:
+                return Key(cell, "viz_log")
             case ["alive", service, instance]:
                 return Key(cell, "alive", service=check_id("service", service), instance=check_id("instance", instance))
             case ["cell"]:
@@ -228,6 +237,8 @@ def build(k: Key) -> str:
             return viz_bodies(k.cell)
         case "viz_transforms":
             return viz_transforms(k.cell)
+        case "viz_log":
+            return viz_log(k.cell)
         case "alive":
             return alive(k.cell, k.service, k.instance)
         case "cell":

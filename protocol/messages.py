@@ -200,11 +200,12 @@ TYPE_OF_KIND: dict[str, type[Message]] = {
     "sim_truth": SimTruth,
 }
 
-# Key kinds whose payload is one of Foxglove's well-known schemas (JSON): the 3D view, in traces only.
+# Key kinds whose payload is one of Foxglove's well-known schemas (JSON): the 3D view in traces and live, the live log.
 FOXGLOVE_OF_KIND: dict[str, str] = {
     "viz_closest": "foxglove.SceneUpdate",
     "viz_bodies": "foxglove.SceneUpdate",
     "viz_transforms": "foxglove.FrameTransforms",
+    "viz_log": "foxglove.Log",
 }
 
 _encoder = msgspec.json.Encoder()

@@ -21,6 +21,7 @@ VERBS = {
     "record": ("services.recorder.main", "record every message of a cell to MCAP"),
     "replay": ("services.replay.main", "republish a recorded MCAP trace on Zenoh (or --check it offline)"),
     "monitor": ("services.monitor.main", "live terminal view of a cell, fed only by Zenoh"),
+    "foxglove": ("services.foxglove.main", "the cell live in Foxglove: a WebSocket server (ws://localhost:8765) fed by Zenoh"),
     "plot": ("services.tools.plot", "PNG figures of distance, d_max and override over time from a trace"),
     "router": ("services.router", "a Zenoh router for the services to meet at"),
 }

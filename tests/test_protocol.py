@@ -46,6 +46,7 @@ def test_every_key_round_trips(cell, robot, shard, obstacle, service, inst):
         keys.viz_closest(cell),
         keys.viz_bodies(cell),
         keys.viz_transforms(cell),
+        keys.viz_log(cell),
     ]
     for k in built:
         parsed = keys.parse(k)

@@ -15,7 +15,8 @@ README = (ROOT / "README.md").read_text()
 BLOCKS = [[ln.strip() for ln in b.strip().splitlines() if ln.strip() and not ln.strip().startswith("#")]
           for b in re.findall(r"```sh\n(.*?)```", README, re.S)]
 READY = {"router": "router listening", "worker": "ready", "aggregator": "aggregator ready", "decider": "decider ready",
-         "record": "recorder ready", "sim": "sim listening", "gateway": "gateway connected"}
+         "record": "recorder ready", "sim": "sim listening", "gateway": "gateway connected",
+         "foxglove": "foxglove bridge ready"}
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 
 

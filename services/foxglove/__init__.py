@@ -1,0 +1,1 @@
+"""`cellguard foxglove`: the cell live in Foxglove, over Foxglove's WebSocket protocol."""
