@@ -215,9 +215,11 @@ def test_incomplete_or_old_closest_holds(spawn, router, overrides, pumps, zsessi
     o = overrides.wait(lambda o: o.cycle >= c, what="incomplete hold")
     assert (o.hold, o.reason) == (True, "incomplete")
     pump.stop()
-    old = msgspec.structs.replace(closest(1.0, cycle=10**6), stamp_ns=time.time_ns() - 10 * 10**9)
+    # the next cycle (one far ahead is refused before it is decided on), with joints 10 s old
+    cycle = pump.cycle + 1
+    old = msgspec.structs.replace(closest(1.0, cycle=cycle), stamp_ns=time.time_ns() - 10 * 10**9)
     zsession.put(keys.closest(CELL, "ur5"), encode(old))
-    o = overrides.wait(lambda o: o.cycle == 10**6, what="stale hold")
+    o = overrides.wait(lambda o: o.cycle == cycle, what="stale hold")
     assert (o.hold, o.reason) == (True, "stale")
 
 

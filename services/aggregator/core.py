@@ -17,6 +17,7 @@ import numpy as np
 
 from protocol.messages import Closest, DistanceReport, SelfPair
 from services.common.cell import Cell
+from services.common.cycles import AheadGuard
 from services.worker.core import shard_name
 
 ZERO = (0.0, 0.0, 0.0)
@@ -58,15 +59,25 @@ class Aggregator:
             n = cell.shards(r.id).count
             self.robots[r.id] = _Robot(tuple(shard_name(k, n) for k in range(n)))
         self.rejected = 0
+        self.refused: dict[str, int] = {}  # kind -> count (cell, robot, shard, old, future)
+        self.last_refusal = ""  # kind of the newest refusal
+        self._ahead = AheadGuard(cell.rate_hz)
 
     # inputs -----------------------------------------------------------------------------
     def on_report(self, msg: DistanceReport, now_ns: int) -> tuple[list[Closest], str | None]:
         """Take a shard's report; returns the Closest it completes (if any) and why it was refused (if it was)."""
         r = self.robots.get(msg.robot)
         if msg.cell != self.cell.name or r is None:
-            return [], self._refuse(f"report for unknown cell/robot {msg.cell}/{msg.robot}")
+            return [], self._refuse(f"report for unknown cell/robot {msg.cell}/{msg.robot}", "cell" if msg.cell != self.cell.name else "robot")
         if msg.shard not in r.shards:
-            return [], self._refuse(f"report from unknown shard {msg.robot}/{msg.shard} (expected {', '.join(r.shards)})")
+            return [], self._refuse(f"report from unknown shard {msg.robot}/{msg.shard} (expected {', '.join(r.shards)})", "shard")
+        if msg.cycle <= r.last_cycle:
+            # late (its cycle went out incomplete at the deadline) or a repeat: nothing more to publish
+            return [], self._refuse(f"report of {msg.robot}/{msg.shard} for cycle {msg.cycle}, cycle {r.last_cycle} already published", "old")
+        # One report far ahead must not supersede every real cycle after it (nor make another robot's).
+        why = self._ahead.check({rid: c for rid, c in msg.inputs.items() if rid in self.robots} | {msg.robot: msg.cycle}, now_ns)
+        if why:
+            return [], self._refuse(f"report of {msg.robot}/{msg.shard}: {why}", "future")
         # the other robots' cycles this worker measured against exist: wait for their shards too
         for rid, cycle in msg.inputs.items():
             if rid != msg.robot and rid in self.robots:
@@ -104,11 +115,14 @@ class Aggregator:
                 out.append(self._publish(rid, r.last_cycle + 1, complete=False))
         return out
 
-    def _refuse(self, why: str) -> str:
+    def _refuse(self, why: str, kind: str) -> str:
         self.rejected += 1
+        self.refused[kind] = self.refused.get(kind, 0) + 1
+        self.last_refusal = kind
         return why
 
     # output -----------------------------------------------------------------------------
+    @np.errstate(over="ignore", invalid="ignore")  # absurd velocities overflow: caught below, published as incomplete
     def _publish(self, rid: str, cycle: int, complete: bool) -> Closest:
         r = self.robots[rid]
         c = r.pending.get(cycle) or _Cycle(0)
@@ -143,6 +157,14 @@ class Aggregator:
             n = None
         approach = closing_speed(vp, vq, n)
         speed = float(np.linalg.norm(vp))
+        sp = _self_pair(c.reports.values())
+        if not (math.isfinite(approach) and math.isfinite(speed) and (sp is None or math.isfinite(sp.approach_speed))):
+            # Velocities so large that their difference or norm overflows are no robot's: held, and said so.
+            return Closest(
+                cell=self.cell.name, robot=rid, cycle=cycle, stamp_ns=stamp, distance=0.0, link=best.link, other=best.other,
+                point=best.point, other_point=best.other_point, point_velocity=ZERO, other_velocity=ZERO, approach_speed=0.0,
+                link_speed=0.0, link_accel=0.0, link_jerk=0.0, complete=False, missing=(f"invalid:{best.shard}",),
+            )
         accel = jerk = 0.0
         if r.last_stamp_ns is not None and stamp > r.last_stamp_ns and r.last_speed is not None:
             dt = (stamp - r.last_stamp_ns) * 1e-9
@@ -153,7 +175,7 @@ class Aggregator:
             cell=self.cell.name, robot=rid, cycle=cycle, stamp_ns=stamp, distance=best.distance, link=best.link,
             other=best.other, point=best.point, other_point=best.other_point, point_velocity=_t(vp),
             other_velocity=_t(vq), approach_speed=approach, link_speed=speed, link_accel=accel if math.isfinite(accel) else 0.0,
-            link_jerk=jerk if math.isfinite(jerk) else 0.0, complete=True, missing=(), self_pair=_self_pair(c.reports.values()),
+            link_jerk=jerk if math.isfinite(jerk) else 0.0, complete=True, missing=(), self_pair=sp,
             positions=best.positions,
         )
 

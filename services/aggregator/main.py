@@ -9,7 +9,7 @@ from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import DistanceReport, decode
 from services.common.cell import CellError, load_cell
-from services.common.loglimit import LogLimiter
+from services.common.loglimit import Refusals
 from services.common.zenoh_io import Inbox, Outbox, add_zenoh_arguments, warn, instance_id, liveliness_token, open_session, stop_flag
 
 REPORT = 0
@@ -54,12 +54,32 @@ def run(args) -> int:
     inbox.subscribe(keys.all_distances(cell.name), REPORT)
     out = Outbox(session)
     token = liveliness_token(session, keys.alive(cell.name, "aggregator", instance_id()))
-    limiter = LogLimiter()
+    refusals = Refusals("aggregator")
 
-    def log(kind: str, message: str) -> None:
-        line = limiter.line(kind, "aggregator: " + message, time.monotonic_ns())
+    def refuse(kind: str, where: str, problem: str) -> None:
+        line = refusals.refuse(kind, where, problem, time.monotonic_ns())
         if line:
             warn(line)
+
+    def take(sample) -> list:
+        where = str(sample.key_expr)
+        try:
+            k = keys.parse(where)
+        except ProtocolError as exc:
+            refuse("key", where, str(exc))
+            return []
+        try:
+            msg = decode(sample.payload.to_bytes(), DistanceReport)
+        except ProtocolError as exc:
+            refuse("malformed", where, str(exc))
+            return []
+        if (msg.robot, msg.shard) != (k.robot, k.shard):
+            refuse("key", where, f"report of {msg.robot}/{msg.shard} on the key of {k.robot}/{k.shard}")
+            return []
+        closest, why = agg.on_report(msg, time.time_ns())
+        if why:
+            refuse(agg.last_refusal, where, why)
+        return closest
 
     print(f"aggregator ready: {len(cell.robots)} robots, deadline {deadline_s * 1e3:.1f} ms", flush=True)
     published = incomplete = 0
@@ -69,23 +89,16 @@ def run(args) -> int:
         while not stop.is_set():
             item = inbox.get(wait)
             while item is not None:
-                tag, sample = item
-                now = time.time_ns()
-                try:
-                    closest, why = agg.on_report(decode(sample.payload.to_bytes(), DistanceReport), now)
-                    for c in closest:
-                        out.put(keys.closest(cell.name, c.robot), c)
-                        published += 1
-                    if why:
-                        log("refused", f"{sample.key_expr}: {why}")
-                except ProtocolError as exc:
-                    log("malformed", f"{sample.key_expr}: {exc}")
+                for c in take(item[1]):
+                    out.put(keys.closest(cell.name, c.robot), c)
+                    published += 1
                 item = inbox.get_nowait()
             for c in agg.tick(time.time_ns()):
                 out.put(keys.closest(cell.name, c.robot), c)
                 published += 1
                 incomplete += 1
     finally:
+        warn(refusals.summary())  # before the teardown, which may end this process
         from services.common.zenoh_io import shutdown_watchdog
 
         with shutdown_watchdog("aggregator"):
@@ -93,5 +106,5 @@ def run(args) -> int:
             out.close()
             token.undeclare()
             session.close()
-    print(f"aggregator: {published} closest published ({incomplete} incomplete), {agg.rejected} inputs refused", flush=True)
+    print(f"aggregator: {published} closest published ({incomplete} incomplete), {refusals.total} inputs refused", flush=True)
     return 0

@@ -9,6 +9,7 @@ import os
 import socket
 import sys
 
+from protocol.errors import ProtocolError
 from protocol.messages import ENCODING, Message, encode
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -69,6 +70,8 @@ class Outbox:
         self.session = session
         self._pubs = {}
         self._enc = zenoh_encoding()
+        self.unsent = 0  # messages that broke the contract (a non-finite number) and were not published
+        self._limiter = None
 
     def put(self, key: str, msg: Message, block: bool = False) -> None:
         """``block``: this key's samples are never dropped under congestion (the publisher waits instead), for
@@ -80,7 +83,22 @@ class Outbox:
             cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
             pub = self.session.declare_publisher(key, encoding=self._enc, congestion_control=cc)
             self._pubs[key] = pub
-        pub.put(encode(msg))
+        try:
+            data = encode(msg)
+        except ProtocolError as exc:
+            # Never sent, and never the end of the service: whoever waits for it holds the robot at its deadline.
+            self.unsent += 1
+            if self._limiter is None:
+                from services.common.loglimit import LogLimiter
+
+                self._limiter = LogLimiter()
+            import time
+
+            line = self._limiter.line(key, f"not published on {key}: {exc}", time.monotonic_ns())
+            if line:
+                warn(line)
+            return
+        pub.put(data)
 
     def close(self):
         for p in self._pubs.values():

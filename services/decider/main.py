@@ -14,6 +14,10 @@ from services.decider.core import APPROACH, DEADBAND, LAWS, POLICIES
 WAKE_S = 0.002  # longest the loop waits with nothing to read: bounds the jitter of deadline HOLDs
 BATCH = 64  # samples handled before the deadlines are checked again
 CLOSEST, RESUME, JOINTS = range(3)
+# A resume request is acted on only while it is this fresh (by its stamp against this host's clock): a
+# recorded or replayed request must not release a robot later. `cellguard resume` resends for seconds.
+RESUME_MAX_AGE_S = 60.0
+RESUME_AHEAD_S = 5.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -80,14 +84,16 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.append(True))
 
-    from services.common.loglimit import LogLimiter
+    from services.common.cycles import AheadGuard
+    from services.common.loglimit import Refusals
 
-    limiter = LogLimiter()
-    rejected: dict[str, int] = {}
+    refusals = Refusals("decider")
+    # A Closest older than the newest one taken, or further ahead than the gateway can have counted, never
+    # reaches the step: decided on, it would move the robot's override by data of another time.
+    ahead = AheadGuard(cell.rate_hz)
 
     def reject(kind: str, key: str, problem: str, now: int) -> None:
-        rejected[kind] = rejected.get(kind, 0) + 1
-        line = limiter.line(kind, f"decider rejected a sample on {key} ({kind}): {problem}", now)
+        line = refusals.refuse(kind, key, problem, now)
         if line:
             _err(line)
 
@@ -109,6 +115,10 @@ def run(args: argparse.Namespace) -> int:
             reject("cell", key, f"Closest for cell {msg.cell!r}; this decider serves {cell.name!r}", now)
         elif msg.robot != k.robot or msg.robot not in override_keys:
             reject("robot", key, f"Closest for robot {msg.robot!r} on the key of {k.robot!r} (cell robots: {', '.join(core.robots)})", now)
+        elif msg.cycle < (ahead.newest(msg.robot) or 0):
+            reject("old", key, f"Closest of {msg.robot} for cycle {msg.cycle} after cycle {ahead.newest(msg.robot)}", now)
+        elif (why := ahead.check({msg.robot: msg.cycle}, now)) is not None:
+            reject("future", key, why, now)
         else:
             publish(core.on_closest(msg, now))
 
@@ -123,6 +133,10 @@ def run(args: argparse.Namespace) -> int:
             return
         if msg.cell != cell.name or msg.robot != robot or robot not in override_keys:
             reject("resume", key, f"resume for {msg.cell}/{msg.robot} on {key!r}", now)
+            return
+        age = (now - msg.stamp_ns) / 1e9
+        if not -RESUME_AHEAD_S <= age <= RESUME_MAX_AGE_S:
+            reject("resume", key, f"resume of {robot} from {msg.source} stamped {age:.3g} s ago (acted on within {RESUME_MAX_AGE_S:g} s)", now)
             return
         res = core.on_resume(msg, now)
         if res:
@@ -148,8 +162,7 @@ def run(args: argparse.Namespace) -> int:
         from services.common.zenoh_io import shutdown_watchdog
 
         with shutdown_watchdog("decider"):
-            if rejected:
-                _err("decider: rejected " + ", ".join(f"{n} {kind}" for kind, n in sorted(rejected.items())))
+            _err(refusals.summary())
             inbox.close()
             for thing in (token,):
                 try:

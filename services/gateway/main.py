@@ -160,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
     from protocol import keys
     from services.common.cell import CellError, load_cell
     from services.common.zenoh_io import Outbox, instance_id, open_session
-    from services.common.loglimit import LogLimiter
+    from services.common.loglimit import LogLimiter, refusal_summary
     from services.gateway.core import Gateway
 
     try:
@@ -181,11 +181,14 @@ def run(args: argparse.Namespace) -> int:
     from collections import deque
 
     inbox: deque = deque(maxlen=OVERRIDE_QUEUE)
+    overflow = [0]  # samples the full ring dropped unread (a flood on the override keys)
     wake_r, wake_w = socket.socketpair()
     wake_r.setblocking(False)
     wake_w.setblocking(False)
 
     def on_override(sample) -> None:
+        if len(inbox) == OVERRIDE_QUEUE:
+            overflow[0] += 1
         inbox.append((str(sample.key_expr), sample.payload.to_bytes()))
         try:
             wake_w.send(b"\0")
@@ -347,6 +350,7 @@ def run(args: argparse.Namespace) -> int:
         with shutdown_watchdog("gateway"):
             link.close()
             _log(f"gateway stopped: {core.summary()}")
+            _log(refusal_summary("gateway", {**core.rejected, "overflow": overflow[0]}))
             try:
                 token.undeclare()
                 sub.undeclare()

@@ -8,6 +8,7 @@ import numpy as np
 
 from protocol.messages import DistanceReport, JointState, LinkDistance, ObstaclePose, SelfPair
 from services.common.cell import Cell, quat_matrix, shard_links
+from services.common.cycles import AheadGuard
 from services.common.engine import Scene
 
 
@@ -45,6 +46,8 @@ class WorkerState:
     poses: dict[str, _Pose] = field(default_factory=dict)  # newest per dynamic obstacle
     last_cycle: int = -1  # newest cycle computed
     rejected: int = 0
+    refused: dict[str, int] = field(default_factory=dict)  # kind -> count (cell, robot, range, old, future)
+    last_refusal: str = ""  # kind of the newest refusal
     own_arrival_ns: int = 0  # when our robot's newest joints came
 
 
@@ -55,6 +58,16 @@ class Worker:
     MAX_LAG_CYCLES = 2
     # How long to wait for the other robots' joints of our cycle (the gateway sends them back to back).
     SAME_CYCLE_WAIT_NS = 1_000_000
+    # A pose stamped further ahead of the clock than this is refused: kept as the newest, it would stand for
+    # the obstacle for good (every real pose after it "older"), and never grow stale.
+    POSE_AHEAD_NS = 1_000_000_000
+    # Joints beyond their limits by more than this (rad, m), or faster than this many times their URDF
+    # velocity limit, are no robot's: refused, not computed with (the witness velocities would overflow).
+    LIMIT_MARGIN = 0.1
+    SPEED_FACTOR = 100.0
+    # No obstacle in a cell is further than this (m) or faster than this (m/s).
+    MAX_POSE_M = 1e4
+    MAX_POSE_SPEED = 1e4
 
     def __init__(self, cell: Cell, robot: str, shard: tuple[int, int] = (0, 1), scene: Scene | None = None):
         self.cell = cell
@@ -68,38 +81,56 @@ class Worker:
         self.max_age_ns = int(cell.max_pose_age_s * 1e9)
         self.dynamic = [o.id for o in cell.obstacles if o.dynamic]
         self._joint_counts = {r.id: len(r.joints) for r in cell.robots}
+        self._limits = {r.id: [(j.lower - self.LIMIT_MARGIN, j.upper + self.LIMIT_MARGIN, self.SPEED_FACTOR * max(j.velocity, 1.0), j.name)
+                               for j in r.joints] for r in cell.robots}
+        self._ahead = AheadGuard(cell.rate_hz)
 
     def on_joints(self, msg: JointState, now_ns: int = 0) -> str | None:
         """Take a joint state; returns why it was refused, or None."""
         if msg.cell != self.cell.name or msg.robot not in self._joint_counts:
-            return self._refuse(f"joints for unknown cell/robot {msg.cell}/{msg.robot}")
+            kind = "cell" if msg.cell != self.cell.name else "robot"
+            return self._refuse(f"joints for unknown cell/robot {msg.cell}/{msg.robot}", kind)
         n = self._joint_counts[msg.robot]
         if len(msg.positions) != n:
-            return self._refuse(f"joints of {msg.robot}: {len(msg.positions)} values, expected {n}")
+            return self._refuse(f"joints of {msg.robot}: {len(msg.positions)} values, expected {n}", "range")
         if len(msg.velocities) != n:
-            return self._refuse(f"joints of {msg.robot}: {len(msg.velocities)} velocities, expected {n}")
+            return self._refuse(f"joints of {msg.robot}: {len(msg.velocities)} velocities, expected {n}", "range")
+        for q, qd, (lo, hi, fast, name) in zip(msg.positions, msg.velocities, self._limits[msg.robot]):
+            if not (lo <= q <= hi and -fast <= qd <= fast):
+                return self._refuse(f"joints of {msg.robot}: {name} at {q:g} moving {qd:g}/s, beyond its limits", "range")
         old = self.state.joints.get(msg.robot)
         if old is not None and msg.cycle < old.cycle:
-            return self._refuse(f"joints of {msg.robot}: cycle {msg.cycle} older than {old.cycle}")
+            return self._refuse(f"joints of {msg.robot}: cycle {msg.cycle} older than {old.cycle}", "old")
+        why = self._ahead.check({msg.robot: msg.cycle}, now_ns)
+        if why:
+            return self._refuse(f"joints of {msg.robot}: {why}", "future")
         self.state.joints[msg.robot] = msg
         if msg.robot == self.robot and (old is None or msg.cycle > old.cycle):
             self.state.own_arrival_ns = now_ns
         return None
 
-    def on_obstacle(self, msg: ObstaclePose) -> str | None:
+    def on_obstacle(self, msg: ObstaclePose, now_ns: int | None = None) -> str | None:
+        """Take a dynamic obstacle's pose; ``now_ns``: wall clock (ns since the epoch), for poses stamped ahead of it."""
         if msg.cell != self.cell.name or msg.obstacle not in self.dynamic:
-            return self._refuse(f"pose for unknown or static obstacle {msg.cell}/{msg.obstacle}")
+            kind = "cell" if msg.cell != self.cell.name else "obstacle"
+            return self._refuse(f"pose for unknown or static obstacle {msg.cell}/{msg.obstacle}", kind)
         old = self.state.poses.get(msg.obstacle)
         if old is not None and msg.stamp_ns < old.stamp_ns:
-            return self._refuse(f"pose of {msg.obstacle}: stamp older than the last one")
+            return self._refuse(f"pose of {msg.obstacle}: stamp older than the last one", "old")
+        if max(map(abs, msg.position)) > self.MAX_POSE_M or max(map(abs, msg.velocity or (0.0,))) > self.MAX_POSE_SPEED:
+            return self._refuse(f"pose of {msg.obstacle}: at {msg.position}, moving {msg.velocity}: not in a cell", "range")
+        if now_ns is not None and msg.stamp_ns > now_ns + self.POSE_AHEAD_NS:
+            return self._refuse(f"pose of {msg.obstacle}: stamped {(msg.stamp_ns - now_ns) / 1e9:.3g} s ahead of this host's clock", "future")
         try:
             self.state.poses[msg.obstacle] = _Pose.of(msg)
         except ValueError as exc:
-            return self._refuse(f"pose of {msg.obstacle}: {exc}")
+            return self._refuse(f"pose of {msg.obstacle}: {exc}", "range")
         return None
 
-    def _refuse(self, why: str) -> str:
+    def _refuse(self, why: str, kind: str) -> str:
         self.state.rejected += 1
+        self.state.refused[kind] = self.state.refused.get(kind, 0) + 1
+        self.state.last_refusal = kind
         return why
 
     def ready(self, now_ns: int | None = None) -> bool:

@@ -10,7 +10,7 @@ from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import JointState, ObstaclePose, decode
 from services.common.cell import CellError, load_cell
-from services.common.loglimit import LogLimiter
+from services.common.loglimit import Refusals
 from services.common.zenoh_io import Inbox, Outbox, add_zenoh_arguments, warn, instance_id, liveliness_token, open_session, stop_flag
 
 JOINTS, POSE = 0, 1
@@ -56,12 +56,34 @@ def run(args) -> int:
     out = Outbox(session)
     token = liveliness_token(session, keys.alive(cell.name, "worker", f"{args.robot}-{worker.shard}-{instance_id()}"))
     key = keys.distance(cell.name, args.robot, worker.shard)
-    limiter = LogLimiter()
+    refusals = Refusals(f"worker {args.robot}/{worker.shard}")
 
-    def log(kind: str, message: str) -> None:
-        line = limiter.line(kind, f"worker {args.robot}/{worker.shard}: " + message, time.monotonic_ns())
+    def refuse(kind: str, where: str, problem: str) -> None:
+        line = refusals.refuse(kind, where, problem, time.monotonic_ns())
         if line:
             warn(line)
+
+    def take(tag, sample) -> None:
+        where = str(sample.key_expr)
+        try:
+            k = keys.parse(where)
+        except ProtocolError as exc:
+            return refuse("key", where, str(exc))
+        try:
+            if tag == JOINTS:
+                msg = decode(sample.payload.to_bytes(), JointState)
+                if msg.robot != k.robot:
+                    return refuse("key", where, f"joints of {msg.robot!r} on the key of {k.robot!r}")
+                why = worker.on_joints(msg, time.monotonic_ns())
+            else:
+                msg = decode(sample.payload.to_bytes(), ObstaclePose)
+                if msg.obstacle != k.obstacle:
+                    return refuse("key", where, f"pose of {msg.obstacle!r} on the key of {k.obstacle!r}")
+                why = worker.on_obstacle(msg, time.time_ns())
+        except ProtocolError as exc:
+            return refuse("malformed", where, str(exc))
+        if why:
+            refuse(worker.state.last_refusal, where, why)
 
     print(f"worker {args.robot} shard {worker.shard} ready: {len(worker.links)} links", flush=True)
     reports = 0
@@ -72,16 +94,7 @@ def run(args) -> int:
             item = inbox.get(wait)
             # Take everything queued, then compute only the newest cycle: never a backlog.
             while item is not None:
-                tag, sample = item
-                try:
-                    if tag == JOINTS:
-                        why = worker.on_joints(decode(sample.payload.to_bytes(), JointState), time.monotonic_ns())
-                    else:
-                        why = worker.on_obstacle(decode(sample.payload.to_bytes(), ObstaclePose))
-                    if why:
-                        log("refused", f"{sample.key_expr}: {why}")
-                except ProtocolError as exc:
-                    log("malformed", f"{sample.key_expr}: {exc}")
+                take(*item)
                 item = inbox.get_nowait()
             now = time.monotonic_ns()
             if worker.ready(now):
@@ -96,6 +109,7 @@ def run(args) -> int:
             else:
                 wait = 0.2
     finally:
+        warn(refusals.summary())  # before the teardown, which may end this process
         from services.common.zenoh_io import shutdown_watchdog
 
         with shutdown_watchdog("worker"):
@@ -110,5 +124,5 @@ def run(args) -> int:
         a = np.array(list(held)[len(held) // 10:] or list(held), dtype=float) / 1e6
         timing = (f"; in the worker p50 {np.median(a[:, 0]):.2f} ms p99 {np.percentile(a[:, 0], 99):.2f} ms"
                   f" (compute p50 {np.median(a[:, 1]):.2f} ms)")
-    print(f"worker {args.robot}/{worker.shard}: {reports} reports, {worker.state.rejected} inputs refused{timing}", flush=True)
+    print(f"worker {args.robot}/{worker.shard}: {reports} reports, {refusals.total} inputs refused{timing}", flush=True)
     return 0
