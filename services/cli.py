@@ -22,6 +22,7 @@ VERBS = {
     "replay": ("services.replay.main", "republish a recorded MCAP trace on Zenoh (or --check it offline)"),
     "monitor": ("services.monitor.main", "live terminal view of a cell, fed only by Zenoh"),
     "foxglove": ("services.foxglove.main", "the cell live in Foxglove: a WebSocket server (ws://localhost:8765) fed by Zenoh"),
+    "ros2": ("services.ros2.main", "the cell as ROS 2 topics (rmw_zenoh): joint states, closest markers, overrides, states; resume"),
     "plot": ("services.tools.plot", "PNG figures of distance, d_max and override over time from a trace"),
     "router": ("services.router", "a Zenoh router for the services to meet at"),
 }

@@ -16,7 +16,7 @@ BLOCKS = [[ln.strip() for ln in b.strip().splitlines() if ln.strip() and not ln.
           for b in re.findall(r"```sh\n(.*?)```", README, re.S)]
 READY = {"router": "router listening", "worker": "ready", "aggregator": "aggregator ready", "decider": "decider ready",
          "record": "recorder ready", "sim": "sim listening", "gateway": "gateway connected",
-         "foxglove": "foxglove bridge ready"}
+         "foxglove": "foxglove bridge ready", "ros2": "ros2 bridge ready"}
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 
 

@@ -1,0 +1,129 @@
+"""`cellguard ros2`: the cell's Zenoh keys as ROS 2 topics in rmw_zenoh's format, on the same session, on one loop."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from services.common.zenoh_io import add_zenoh_arguments
+
+BATCH = 2000
+WAIT_S = 0.05
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from services.launcher.main import DEFAULT_CELL
+
+    p.add_argument("cell", nargs="?", default=str(DEFAULT_CELL), metavar="CELL",
+                   help="cell file (default: cells/two_arm.yaml), or with --cell-from-network the cell's name")
+    p.add_argument("--cell-from-network", action="store_true", help="fetch the cell from the cellguard/<cell>/cell queryable")
+    p.add_argument("--domain", type=_domain, default=None, metavar="N",
+                   help="ROS 2 domain id (default: $ROS_DOMAIN_ID, else 0)")
+    add_zenoh_arguments(p)
+
+
+def _domain(s: str) -> int:
+    if not s.isdigit() or int(s) > 232:
+        raise argparse.ArgumentTypeError(f"expected a ROS 2 domain id 0..232, got {s!r}")
+    return int(s)
+
+
+def _err(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    domain = args.domain
+    if domain is None:
+        env = os.environ.get("ROS_DOMAIN_ID", "").strip()
+        try:
+            domain = _domain(env) if env else 0
+        except argparse.ArgumentTypeError as exc:
+            _err(f"error: ROS_DOMAIN_ID: {exc}")
+            return 2
+    from services.common.cell import CellError, load_cell
+    from services.common.zenoh_io import open_session
+
+    session = None
+    try:
+        if args.cell_from_network:
+            from services.common.cellshare import fetch
+
+            session = open_session(args)
+            cell = fetch(session, args.cell)
+        else:
+            cell = load_cell(args.cell)
+        from services.ros2.core import Ros2Bridge
+
+        bridge = Ros2Bridge(cell)
+    except (CellError, ValueError) as exc:
+        _err(f"error: {exc}")
+        if session is not None:
+            session.close()
+        return 2
+    import zenoh
+
+    from protocol import keys
+    from services.common.zenoh_io import Inbox, Outbox, instance_id, liveliness_token, shutdown_watchdog, stop_flag
+    from services.ros2 import rmw_zenoh as rz
+
+    if session is None:
+        session = open_session(args)
+    zid = str(session.info.zid())
+    node = f"cellguard_{rz.ros_name(cell.name)}"
+    namespace = "/"
+    entities = [liveliness_token(session, rz.node_token(domain, zid, 0, namespace, node))]
+    cdr = zenoh.Encoding(rz.CDR_ENCODING)
+    pubs: dict[str, list] = {}  # topic -> [publisher, gid, next sequence number]
+    for i, t in enumerate(bridge.published, start=1):
+        h = bridge.type_hash(t.ros_type)
+        token = rz.endpoint_token(domain, zid, 0, i, rz.PUBLISHER, namespace, node, t.name, t.ros_type, h)
+        entities.append(liveliness_token(session, token))
+        pubs[t.name] = [session.declare_publisher(rz.topic_key(domain, t.name, t.ros_type, h), encoding=cdr), rz.gid(token), 1]
+    inbox = Inbox(session)
+    for expr in bridge.subscriptions():
+        inbox.subscribe(expr, None)
+    for i, t in enumerate(bridge.subscribed, start=len(bridge.published) + 1):
+        h = bridge.type_hash(t.ros_type)
+        entities.append(liveliness_token(session, rz.endpoint_token(domain, zid, 0, i, rz.SUBSCRIPTION, namespace, node, t.name,
+                                                                    t.ros_type, h)))
+        inbox.subscribe(rz.topic_key(domain, t.name, t.ros_type, h), t.name)
+    entities.append(liveliness_token(session, keys.alive(cell.name, "ros2", instance_id())))
+    out = Outbox(session)
+    source = f"cellguard-ros2@{instance_id()}"
+    stop = stop_flag()
+    print(f"ros2 bridge ready: domain {domain}, node {namespace}{node}, {len(bridge.published)} topics under {bridge.prefix}", flush=True)
+    sent = resumed = 0
+    try:
+        while not stop.is_set():
+            item = inbox.get(WAIT_S)
+            n = 0
+            while item is not None:
+                topic, s = item
+                if topic is None:
+                    for o in bridge.on_sample(str(s.key_expr), s.payload.to_bytes()):
+                        pub = pubs[o.topic]
+                        pub[0].put(o.cdr, attachment=rz.attachment(pub[2], o.stamp_ns, pub[1]))
+                        pub[2] += 1
+                        sent += 1
+                else:
+                    req = bridge.on_resume(topic, s.payload.to_bytes(), time.time_ns(), source)
+                    if req is not None:
+                        out.put(*req)
+                        resumed += 1
+                n += 1
+                item = inbox.get_nowait() if n < BATCH else None
+    finally:
+        print(f"ros2 bridge stopped: {sent} messages published, {resumed} resume requests, {bridge.rejected} samples refused", flush=True)
+        with shutdown_watchdog("ros2"):
+            inbox.close()
+            out.close()
+            for e in [*entities, *(p[0] for p in pubs.values())]:
+                try:
+                    e.undeclare()
+                except Exception:
+                    pass
+            session.close()
+    return 0
