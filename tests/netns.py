@@ -22,6 +22,7 @@ class Hosts:
         self.bridge = f"cgbr{tag}"
         self.ns: dict[str, str] = {}
         self.addr: dict[str, str] = {}
+        self.veth: dict[str, str] = {}  # host -> its veth end on the bridge (root namespace)
         sh("ip", "link", "add", self.bridge, "type", "bridge")
         sh("ip", "link", "set", self.bridge, "up")
         for i, name in enumerate(names, start=1):
@@ -36,7 +37,11 @@ class Hosts:
             sh("ip", "-n", ns, "addr", "add", f"{addr}/24", "dev", peer)
             sh("ip", "-n", ns, "link", "set", peer, "up")
             sh("ip", "-n", ns, "link", "set", "lo", "up")
-            self.ns[name], self.addr[name] = ns, addr
+            self.ns[name], self.addr[name], self.veth[name] = ns, addr, veth
+
+    def link(self, host: str, up: bool) -> None:
+        """Plug or unplug ``host``'s cable: its veth on the bridge side goes up or down (the host sees no carrier)."""
+        sh("ip", "link", "set", self.veth[host], "up" if up else "down")
 
     def prefix(self, host: str) -> list[str]:
         """Command prefix that runs a program on ``host``."""
