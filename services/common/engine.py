@@ -161,7 +161,10 @@ class Body:
         # (n . x <= d) give the first, cheap test of a point against it.
         with np.errstate(invalid="ignore", divide="ignore"):  # trimesh's mass properties of a flat part divide by 0
             self.solid = bool(src is None and mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
-        self.anchor = v[0].copy()
+        # one vertex of each connected piece: a piece inside a solid shows as one of these inside it
+        labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(f))
+        _, first = np.unique(labels, return_index=True)
+        self.anchor = np.ascontiguousarray(v[f[np.sort(first), 0]])
         self.hull_n = np.ascontiguousarray(hull.face_normals, dtype=np.float64)
         self.hull_d = np.einsum("ij,ij->i", self.hull_n, hull.triangles[:, 0, :])
         faces = np.hstack([np.full((len(hull.faces), 1), 3), hull.faces]).ravel()
@@ -419,7 +422,11 @@ class Scene:
         self._ts = np.array([b._t for b in bodies])
         for i, b in enumerate(bodies):
             b._R, b._t = self._Rs[i], self._ts[i]
-        self._anchor = np.array([b.anchor for b in bodies])
+        # every body's anchors (one vertex per connected piece) in one array, body by body
+        self._anchor = np.vstack([b.anchor for b in bodies])
+        self._anchor_of = np.repeat(np.arange(len(bodies)), [len(b.anchor) for b in bodies])
+        starts = np.concatenate(([0], np.cumsum([len(b.anchor) for b in bodies])))
+        self._anchor_rows = [np.arange(starts[k], starts[k + 1]) for k in range(len(bodies))]
         self._centre = np.array([b.center for b in bodies])
         self._radius = np.array([b.radius for b in bodies])
         self._solid = np.array([b.solid for b in bodies])
@@ -611,11 +618,12 @@ class Scene:
         """
         ia = [self._index[b.name] for b in own]
         ib = [self._index[b.name] for b in others]
-        anchors = np.einsum("kij,kj->ki", self._Rs, self._anchor) + self._ts
+        src = self._anchor_of
+        anchors = np.einsum("kij,kj->ki", self._Rs[src], self._anchor) + self._ts[src]
         centres = np.einsum("kij,kj->ki", self._Rs, self._centre) + self._ts
-        # [i, j]: own anchor i to other centre j, less j's radius; [j, i] of the second: the other way round
-        d1 = np.sqrt(((anchors[ia][:, None, :] - centres[ib][None, :, :]) ** 2).sum(axis=2)) - self._radius[ib][None, :]
-        d2 = np.sqrt(((anchors[ib][None, :, :] - centres[ia][:, None, :]) ** 2).sum(axis=2)) - self._radius[ia][:, None]
+        # [i, j]: own body i's nearest anchor to other centre j, less j's radius; d2 the other way round
+        d1 = self._anchor_gaps(anchors, ia, centres[ib], self._radius[ib])
+        d2 = self._anchor_gaps(anchors, ib, centres[ia], self._radius[ia]).T
         near = ((d1 <= 1e-9) & self._solid[ib][None, :]) | ((d2 <= 1e-9) & self._solid[ia][:, None])
         if mask is not None:
             near &= mask
@@ -635,8 +643,11 @@ class Scene:
                         if c > 0.0:
                             outside[key] = c
                             continue
-                p = anchors[self._index[x.name]]
-                gap = self._outside(p, y)
+                gap, p = math.inf, None
+                for p in anchors[self._anchor_rows[self._index[x.name]]]:
+                    gap = min(gap, self._outside(p, y))
+                    if gap <= 0.0:
+                        break
                 if gap > 0.0:
                     outside[key] = gap
                     continue
@@ -645,6 +656,14 @@ class Scene:
                 hits[i] = PairResult(0.0, b.name, pt, pt)
                 break
         return hits
+
+    def _anchor_gaps(self, anchors: np.ndarray, bodies: list[int], centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+        """[k, j]: over the anchors of body ``bodies[k]``, the least |anchor - centres[j]| - radii[j]."""
+        rows = [self._anchor_rows[k] for k in bodies]
+        sel = np.concatenate(rows)
+        D = np.sqrt(((anchors[sel][:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)) - radii[None, :]
+        starts = np.concatenate(([0], np.cumsum([len(r) for r in rows])[:-1]))
+        return np.minimum.reduceat(D, starts, axis=0)
 
     @staticmethod
     def _outside(p: np.ndarray, b: Body) -> float:
@@ -897,9 +916,10 @@ def reference_min(a: Body, others: list[Body]) -> PairResult:
         d, p, q = reference_pair(a, b)
         for x, y in ((a, b), (b, a)):
             if d > 0.0 and y.solid:
-                pw = x._R @ x.anchor + x._t
-                if _winding(y.mesh, y._R.T @ (pw - y._t)) > 0.5:
-                    d, p, q = 0.0, pw, pw
+                for pw in x.anchor @ x._R.T + x._t:
+                    if _winding(y.mesh, y._R.T @ (pw - y._t)) > 0.5:
+                        d, p, q = 0.0, pw, pw
+                        break
         if best is None or d < best.distance:
             best = PairResult(d, b.name, tuple(map(float, p)), tuple(map(float, q)))
     return best

@@ -172,7 +172,10 @@ class RobotModel:
             kind = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic"}.get(j.type, "fixed")
             origin = np.array(j.origin, dtype=float) if j.origin is not None else np.eye(4)
             axis = np.array(j.axis if j.axis is not None else (1.0, 0.0, 0.0), dtype=float)
-            axis /= np.linalg.norm(axis)
+            norm = float(np.linalg.norm(axis))
+            if kind != "fixed" and not norm > 0.0:
+                raise ValueError(f"{spec.urdf}: joint {j.name} moves about a zero axis")
+            axis = axis / norm if norm > 0.0 else np.array([1.0, 0.0, 0.0])  # a fixed joint's axis is never used
             idx, mult, off = -1, 1.0, 0.0
             if kind != "fixed":
                 if j.mimic is not None:
