@@ -17,7 +17,8 @@ from protocol.errors import ProtocolError
 #   3 - self-collision: DistanceReport and Closest carry the robot's closest pair of its own links
 #       (``self_pair``, None when every own pair is beyond the engine's self horizon); Override
 #       names the pair it acted on (``cause``); DistanceReport and Closest carry the robot's joint
-#       positions (``positions``: where it is along its program, for yielding).
+#       positions (``positions``: where it is along its program, for yielding); Override names the
+#       decider instance that made it (``decider``: the gateway follows one).
 SCHEMA_VERSION = 3
 
 # The same name is used as the Zenoh encoding and the MCAP message encoding.
@@ -149,6 +150,7 @@ class Override(Message, frozen=True, kw_only=True):
     approaching: Annotated[bool, _doc("the pair closes in faster than the 1 mm/s deadband")]
     reason: Annotated[str, _doc("clear | warning | hold | receding | incomplete | stale | deadline | command")]
     cause: Annotated[str, _doc('the object of the pair acted on ("obstacle:<id>", "<robot>:<link>"), "" when none')] = ""
+    decider: Annotated[str, _doc("the decider instance that made it (host-pid); the gateway follows one and holds on two")] = ""
 
 
 class ControllerCommand(Message, frozen=True, kw_only=True):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import threading
 
@@ -25,8 +26,15 @@ def run(args) -> int:
         except CellError as exc:
             print(f"error: {exc}", flush=True)
             return 2
-    listen = args.listen or [DEFAULT_ENDPOINT]
-    conf = make_config(args.config, args.connect, listen, "router")
+    conf = make_config(args.config, args.connect, args.listen, "router")
+    # a config file's own endpoints stand unless --listen replaces them (deploy/zenoh/tls-router.json5 listens on tls/)
+    listen = args.listen
+    if not listen and args.config:
+        given = json.loads(conf.get_json("listen/endpoints"))
+        listen = given if isinstance(given, list) else None
+    if not listen:
+        listen = [DEFAULT_ENDPOINT]
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
     try:
         session = zenoh.open(conf)
     except Exception as exc:

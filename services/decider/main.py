@@ -7,6 +7,8 @@ import signal
 import sys
 import time
 
+import msgspec
+
 from services.common.cliargs import non_negative, positive
 from services.common.zenoh_io import add_zenoh_arguments
 from services.decider.core import APPROACH, DEADBAND, LAWS, POLICIES
@@ -97,9 +99,11 @@ def run(args: argparse.Namespace) -> int:
         if line:
             _err(line)
 
+    me = instance_id()  # named in every Override: the gateway follows one decider and holds on two
+
     def publish(overrides) -> None:
         for ov in overrides:
-            out.put(override_keys[ov.robot], ov)
+            out.put(override_keys[ov.robot], msgspec.structs.replace(ov, decider=me))
 
     def on_closest(sample) -> None:
         key = str(sample.key_expr)
@@ -205,7 +209,7 @@ def _run_off(args, cell) -> int:
                 if js is not None and js.robot in robots and js.cell == cell.name:
                     out.put(robots[js.robot], Override(cell=cell.name, robot=js.robot, cycle=js.cycle, stamp_ns=time.time_ns(), value=1.0,
                                                        hold=False, policy="off", law="none", distance=p.d_max, d_min=p.d_min,
-                                                       d_max=p.d_max, approaching=False, reason="clear"))
+                                                       d_max=p.d_max, approaching=False, reason="clear", decider=instance_id()))
                 item = inbox.get_nowait()
     finally:
         from services.common.zenoh_io import shutdown_watchdog

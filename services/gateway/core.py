@@ -12,7 +12,11 @@ from protocol.messages import ControllerCommand, JointState, Override, decode
 from services.common.cell import Cell
 
 # Rejection kinds, for counting and for one stderr line each.
-REJECT_KINDS = ("key", "malformed", "range", "cell", "robot", "future", "stale")
+REJECT_KINDS = ("key", "malformed", "range", "cell", "robot", "decider", "future", "stale")
+# Another decider is followed only once the one followed has been silent this long (a decider restarted comes
+# back as a new instance after a few seconds); overrides from a second one while the first speaks hold every
+# robot until the second has been silent as long.
+FOLLOW_NS = 1_000_000_000
 
 
 @dataclass
@@ -97,6 +101,10 @@ class Gateway:
         self.polls = 0
         self.skipped_polls = 0
         self.poll_rtts: deque[int] = deque(maxlen=20_000)  # JPOS? sent -> JPOS received, ns
+        self.decider: str | None = None  # the decider instance followed (Override.decider)
+        self.decider_heard_ns = 0
+        self.rival: str | None = None  # the other decider last heard while following one
+        self.rival_until_ns = 0  # every robot is held until then: two deciders
 
     # --- connection ------------------------------------------------------------
 
@@ -264,6 +272,13 @@ class Gateway:
         r = self.robots.get(robot)
         if r is None or ov.robot != robot:
             return self._reject("robot", robot, f"override for robot {ov.robot!r} on {key!r}")
+        if self.decider is None or (ov.decider != self.decider and now_ns - self.decider_heard_ns > FOLLOW_NS):
+            self.decider = ov.decider  # the first, or the one before went silent (a decider restarted)
+        if ov.decider != self.decider:
+            self.rival, self.rival_until_ns = ov.decider, now_ns + FOLLOW_NS
+            return self._reject("decider", robot, f"two deciders: an override from {ov.decider!r} while following {self.decider!r}; "
+                                                  f"every robot held until only one speaks")
+        self.decider_heard_ns = now_ns
         if not 0.0 <= ov.value <= 1.0:
             return self._reject("range", robot, f"value {ov.value} outside [0, 1]")
         if ov.cycle > self.cycle:
@@ -293,7 +308,9 @@ class Gateway:
             if self.cycle < r.retry_cycle:
                 continue
             ov = r.latest if r.latest is not None and r.latest.cycle >= self.min_cycle else None
-            if ov is not None and self._fresh(ov, now_ns):
+            if now_ns < self.rival_until_ns:
+                hold, percent, reason, ov_cycle = True, 0.0, "two deciders", -1
+            elif ov is not None and self._fresh(ov, now_ns):
                 hold, percent, reason, ov_cycle = ov.hold, 0.0 if ov.hold else ov.value * 100.0, "override", ov.cycle
             else:
                 if ov is None:

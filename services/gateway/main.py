@@ -333,7 +333,10 @@ def run(args: argparse.Namespace) -> int:
             now = clock()
             while inbox:
                 key_expr, payload = inbox.popleft()
+                followed = core.decider
                 rej = core.offer(key_expr, payload, now)
+                if core.decider != followed:
+                    _log(f"gateway follows decider {core.decider or '(unnamed)'}" + (f" ({followed} went silent)" if followed is not None else ""))
                 if rej is not None:
                     msg = limiter.line("reject-" + rej.kind, f"gateway rejected an override ({rej.kind}): {rej.message}", now)
                     if msg:

@@ -250,6 +250,7 @@ def _check_decider(cell, msgs, res: CheckResult) -> None:
             got = dec.on_closest(c, now)
         if not got:
             raise Mismatch(topic, m.cycle, f"recorded an Override ({m.reason}), the decider step made none")
+        got[0] = msgspec.structs.replace(got[0], decider=m.decider)  # which process made it is no part of the decision
         if encode(got[0]) != encode(m):
             diff = [f for f in m.__struct_fields__ if getattr(m, f) != getattr(got[0], f)]
             raise Mismatch(topic, m.cycle, "override differs in " + ", ".join(
