@@ -18,7 +18,9 @@ from protocol.errors import ProtocolError
 #       (``self_pair``, None when every own pair is beyond the engine's self horizon); Override
 #       names the pair it acted on (``cause``); DistanceReport and Closest carry the robot's joint
 #       positions (``positions``: where it is along its program, for yielding); Override names the
-#       decider instance that made it (``decider``: the gateway follows one).
+#       decider instance that made it (``decider``: the gateway follows one). Later, with defaults
+#       (version-3 traces without them decode as exact): DistanceReport and Closest carry ``exact``
+#       and ``gap`` (a query whose time budget ran out reports a proven lower bound).
 SCHEMA_VERSION = 3
 
 # The same name is used as the Zenoh encoding and the MCAP message encoding.
@@ -109,6 +111,9 @@ class DistanceReport(Message, frozen=True, kw_only=True):
     poses: Annotated[dict[str, int], _doc("dynamic obstacle -> stamp_ns of the pose used")] = {}
     self_pair: Annotated[SelfPair | None, _doc("own links within the self horizon, closest first")] = None
     positions: Annotated[tuple[float, ...], _doc("the robot's own joint positions it measured with, rad (m for prismatic)")] = ()
+    exact: Annotated[bool, _doc("false: the query's time budget ran out, and distance, the link minima and self_pair may be proven "
+                                "lower bounds (never above the true values); link and other name the pair the bound is from")] = True
+    gap: Annotated[float, msgspec.Meta(ge=0.0, description="m: the true minimum lies in [distance, distance + gap]; 0 when exact")] = 0.0
 
 
 class Closest(Message, frozen=True, kw_only=True):
@@ -132,6 +137,9 @@ class Closest(Message, frozen=True, kw_only=True):
     missing: Annotated[tuple[str, ...], _doc('shards that did not report in time, "unknown:<id>" for a body with no recent data')] = ()
     self_pair: Annotated[SelfPair | None, _doc("the closest pair of the robot's own links, when within the self horizon")] = None
     positions: Annotated[tuple[float, ...], _doc("the robot's joint positions of this cycle (where it is along its program)")] = ()
+    exact: Annotated[bool, _doc("false: a shard's query ran out of time: distance and self_pair may be proven lower bounds "
+                                "(never above the true values)")] = True
+    gap: Annotated[float, msgspec.Meta(ge=0.0, description="m: the true minimum lies in [distance, distance + gap]; 0 when exact")] = 0.0
 
 
 class Override(Message, frozen=True, kw_only=True):

@@ -131,7 +131,8 @@ class Aggregator:
         r.last_cycle = cycle
         missing = tuple(s for s in r.shards if s not in c.reports)
         unknown = sorted({u for rep in c.reports.values() for u in rep.unknown})
-        best = min(c.reports.values(), key=lambda rep: rep.distance) if c.reports else None
+        # an exact report wins a tie: its value is then the minimum, whatever the bounds beside it
+        best = min(c.reports.values(), key=lambda rep: (rep.distance, not rep.exact)) if c.reports else None
         stamp = best.stamp_ns if best is not None else 0
         if best is None or missing or unknown:
             # Incomplete: distance 0 so the decider holds; name what is missing.
@@ -148,7 +149,11 @@ class Aggregator:
         vq = np.array(best.other_velocity)
         gap = q - p
         norm = float(np.linalg.norm(gap))
-        if norm > 1e-9:
+        if not best.exact:
+            # A bound's points are two points fixed to the bodies, not a closest pair: no separation direction,
+            # so the full relative speed counts as closing (as in contact), which never understates it.
+            n = None
+        elif norm > 1e-9:
             n = gap / norm
             r.last_normal = tuple(float(x) for x in n)
         elif r.last_normal is not None:
@@ -158,6 +163,9 @@ class Aggregator:
         approach = closing_speed(vp, vq, n)
         speed = float(np.linalg.norm(vp))
         sp = _self_pair(c.reports.values())
+        exact = all(rep.exact for rep in c.reports.values())
+        # every shard's true minimum is at most its distance + gap: the robot's lies below the least of them
+        bound_gap = 0.0 if exact else max(min(rep.distance + rep.gap for rep in c.reports.values()) - best.distance, 0.0)
         if not (math.isfinite(approach) and math.isfinite(speed) and (sp is None or math.isfinite(sp.approach_speed))):
             # Velocities so large that their difference or norm overflows are no robot's: held, and said so.
             return Closest(
@@ -176,7 +184,7 @@ class Aggregator:
             other=best.other, point=best.point, other_point=best.other_point, point_velocity=_t(vp),
             other_velocity=_t(vq), approach_speed=approach, link_speed=speed, link_accel=accel if math.isfinite(accel) else 0.0,
             link_jerk=jerk if math.isfinite(jerk) else 0.0, complete=True, missing=(), self_pair=sp,
-            positions=best.positions,
+            positions=best.positions, exact=exact, gap=bound_gap,
         )
 
 

@@ -125,9 +125,21 @@ class PolicySpec:
     self_d_min: float = 0.005
     self_d_max: float = 0.012
     self_slow_time: float = 0.25  # s the controller takes to bring the override down (see Decider.self_zone)
+    # ms a worker's query may take per cycle (FK included) before it stops on a proven lower bound
+    # (exact: false); None: BUDGET_SHARE of the cycle period (see query_budget_ns)
+    budget_ms: float | None = None
 
 
 SELF_HORIZON = 0.1  # m: own-link pairs farther than this are proven so, not measured
+BUDGET_SHARE = 0.4  # default query budget: this share of the cycle period (4 ms at 100 Hz, 1.6 ms at 250 Hz)
+
+
+def query_budget_ns(cell: "Cell") -> int:
+    """A worker's time budget per query and cycle, ns: policy.budget_ms, else BUDGET_SHARE of the period."""
+    ms = cell.policy.budget_ms
+    if ms is None:
+        return int(BUDGET_SHARE * 1e9 / cell.rate_hz)
+    return int(ms * 1e6)
 
 
 def self_horizon(policy: PolicySpec) -> float:
@@ -383,6 +395,9 @@ def parse_cell(text: str, file: str, base_dir: Path, *, urdf_joints=None) -> Cel
     if len(robots) == 1 and not obstacles:
         doc.fail("obstacles", "a cell with one robot needs at least one obstacle to keep a distance from")
     policy = _policy(doc, top.get("policy", {}), "policy")
+    if policy.budget_ms is not None and policy.budget_ms > 1e3 / rate:
+        doc.fail("policy.budget_ms", f"{policy.budget_ms:g} ms is more than the cycle period ({1e3 / rate:g} ms at rate_hz {rate:g}): "
+                                     "a query must end within its cycle")
     sharding = _sharding(doc, top.get("sharding", {}), "sharding", {r.id: r for r in robots})
     return Cell(name, str(Path(file).resolve()) if Path(file).exists() else file, rate, max_age, tuple(robots), tuple(obstacles), policy, sharding, text)
 
@@ -547,6 +562,8 @@ def _policy(doc: _Doc, v: Any, path: str) -> PolicySpec:
             vals[k] = doc.boolean(x, p)
         elif k == "recovery":
             vals[k] = doc.number(x, p, lo=1.0)
+        elif k == "budget_ms":
+            vals[k] = doc.number(x, p, positive=True)
         else:
             vals[k] = doc.number(x, p, lo=0.0)
     if not vals["d_min"] < vals["d_max"]:

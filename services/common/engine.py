@@ -23,6 +23,15 @@ child pair starts from the parent's bound (a child pair is at least as far as it
 pair). Leaves that still fail get the exact BVH distance. The exhaustive reference keeps
 the whole meshes.
 
+Anytime: a query may carry a Budget (a clock passed in and a deadline). The search is best-first
+over bounds, so at every step the smallest bound still open is a proven lower bound of each link's
+minimum; when the budget runs out between two steps, the query stops and reports that bound
+(PairResult/QueryResult ``exact`` False, ``gap`` to the best exact candidate or to a vertex-to-vertex
+upper bound), never more than the true distance. Containment tests count against the budget (an
+untested containment can only be bound by 0); the self search runs first, on at most SELF_SHARE of it,
+so a world search that takes all the time still leaves the own pairs some. What the query proved is kept for
+the next one as usual, exact values included as bounds, so a cut query costs the next one nothing.
+
 Poses come from RobotModel.poses, the one definition of every body's frame (meshes in their
 body frames, the tool at flange @ tool.pose); unchanged joint values (bit-identical) keep their poses.
 """
@@ -48,6 +57,7 @@ _EYE3 = np.eye(3)
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 
 
+SELF_SHARE = 0.25  # the self search runs first, on at most this share of a query's budget; the world search gets the rest
 MOTION_REFRESH = 0.02  # m: a body moved further than this since the last query also gets fresh sphere bounds
 PLAN_AGE = 8  # a pair is split from memory this many queries in a row before its hulls are asked again
 TREE_DEPTH = 3  # levels of parts below a whole mesh
@@ -261,12 +271,46 @@ _REQ_PLAIN = fcl.DistanceRequest()
 _COLL_REQ = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
 
 
+class Budget:
+    """A query's time budget: it runs out once ``clock()`` (integer ns of any monotonic clock the caller
+    passes in: the worker's time.perf_counter_ns, a test's fake clock) reaches ``deadline_ns``.
+
+    The search asks between steps (a hull query, a BVH distance, a containment test), so a query
+    overruns by at most the one step under way. Once out, it stays out for the rest of the query:
+    what it answers then depends only on how many steps fitted.
+    """
+
+    __slots__ = ("clock", "deadline_ns", "spent")
+
+    def __init__(self, clock, deadline_ns: int):
+        self.clock, self.deadline_ns, self.spent = clock, deadline_ns, False
+
+    @classmethod
+    def of(cls, clock, budget_ns: int, start_ns: int | None = None) -> "Budget":
+        """``budget_ns`` from ``start_ns`` (default: now by ``clock``)."""
+        return cls(clock, (clock() if start_ns is None else start_ns) + int(budget_ns))
+
+    def out(self) -> bool:
+        if not self.spent and self.clock() >= self.deadline_ns:
+            self.spent = True
+        return self.spent
+
+    def share(self, fraction: float) -> "Budget":
+        """A budget on the same clock for at most ``fraction`` of what is left of this one from now."""
+        if self.out():
+            return self
+        now = self.clock()
+        return Budget(self.clock, min(self.deadline_ns, now + int(fraction * (self.deadline_ns - now))))
+
+
 @dataclass
 class PairResult:
-    distance: float
+    distance: float  # exact, or with exact False a proven lower bound (the time budget ran out)
     other: str
     point: tuple[float, float, float]
     other_point: tuple[float, float, float]
+    exact: bool = True
+    gap: float = 0.0  # the true minimum lies in [distance, distance + gap]; 0 when exact
 
 
 @dataclass
@@ -282,6 +326,10 @@ class QueryResult:
     stats: dict = field(default_factory=dict)
     # the closest pair of this robot's own links (self-collision), with its first link: (link, PairResult)
     self_pair: tuple[str, PairResult] | None = None
+    # False when the time budget ran out: distance (and the per-link minima, the self pair marked so) may be
+    # proven lower bounds, never above the true values; the true minimum lies in [distance, distance + gap]
+    exact: bool = True
+    gap: float = 0.0
 
     def as_json(self) -> dict:
         out = {
@@ -518,38 +566,57 @@ class Scene:
             raise KeyError(f"robot {rid} has no links {sorted(unknown)}")
         return [self.whole[f"{rid}:{ln}"] for ln in self.models[rid].links if ln in set(links)]
 
-    def query(self, rid: str, links=None) -> QueryResult:
+    def query(self, rid: str, links=None, budget: Budget | None = None) -> QueryResult:
         """Exact per-link minima of robot ``rid`` (optionally a subset of its links) against all other bodies.
 
         Nothing moved since the last query of the same links (robots held, obstacles still):
         the same inputs give the same answer, which is returned again.
+
+        With a ``budget`` that runs out first, the search stops where it is and each link not yet
+        settled reports the smallest lower bound still open (the best-first order makes it the link's
+        proven lower bound), with ``exact`` False and the gap to the best exact candidate; the result
+        is then not kept as the answer for these inputs (the next query carries on from its bounds).
         """
         ckey = (rid, None if links is None else tuple(links))
         hit = self._answers.get(ckey)
         if hit is not None and hit[0] == self._gen:
             return hit[1]
-        res = self._query(rid, links, ckey)
-        self._answers[ckey] = (self._gen, res)
+        res = self._query(rid, links, ckey, budget)
+        if res.exact:
+            self._answers[ckey] = (self._gen, res)
         return res
 
-    def _query(self, rid: str, links, ckey) -> QueryResult:
+    def _query(self, rid: str, links, ckey, budget: Budget | None = None) -> QueryResult:
         own, others = self.own(rid, links), self.others(rid)
         if not others:
             raise ValueError(f"robot {rid}: nothing else in the cell to measure against")
         stats = {"pairs": len(own) * len(others), "hull": 0, "certified": 0, "split": 0, "exact": 0, "cached": 0, "touching": 0,
-                 "inside": 0}
-        found = self._search(ckey, own, others, None, stats, per_link=True)
-        per_link = {a.link: r for a, r in zip(own, found)}
-        best = min(per_link, key=lambda ln: per_link[ln].distance)
-        r = per_link[best]
-        res = QueryResult(r.distance, best, r.other, r.point, r.other_point, per_link, stats)
+                 "inside": 0, "inexact": 0}
+        # The self search first, on a share of the budget: a world search that takes the whole budget must not
+        # leave the own pairs with no time at all, cycle after cycle (their bounds would never tighten).
         mask = self._self_mask(rid, own)
+        self_pair = None
         if mask is not None:
             mine = self.own(rid)
-            sp = self._search(ckey + ("self",), own, mine, mask, stats, per_link=False, limit=self.self_horizon)
-            k = min((i for i, x in enumerate(sp) if x is not None), key=lambda i: sp[i].distance, default=None)
+            sb = budget.share(SELF_SHARE) if budget is not None else None
+            sp = self._search(ckey + ("self",), own, mine, mask, stats, per_link=False, limit=self.self_horizon, budget=sb)
+            k = min((i for i, x in enumerate(sp) if x is not None), key=lambda i: (sp[i].distance, not sp[i].exact), default=None)
             if k is not None:
-                res.self_pair = (own[k].link, sp[k])
+                s = sp[k]
+                if not s.exact:
+                    # every own pair's true minimum is at most the smallest upper bound found for any of them
+                    up = min(x.distance + x.gap for x in sp if x is not None)
+                    s = PairResult(s.distance, s.other, s.point, s.other_point, False, max(up - s.distance, 0.0))
+                self_pair = (own[k].link, s)
+        found = self._search(ckey, own, others, None, stats, per_link=True, budget=budget)
+        per_link = {a.link: r for a, r in zip(own, found)}
+        # an exact link wins a tie: its value is the minimum then, whatever the bounds beside it
+        best = min(per_link, key=lambda ln: (per_link[ln].distance, not per_link[ln].exact))
+        r = per_link[best]
+        res = QueryResult(r.distance, best, r.other, r.point, r.other_point, per_link, stats, self_pair)
+        _settle(res, per_link.values())
+        if self_pair is not None and not self_pair[1].exact:
+            res.exact = False
         return res
 
     def _self_mask(self, rid: str, own: list[Body]) -> np.ndarray | None:
@@ -571,9 +638,10 @@ class Scene:
         return mask if mask.any() else None
 
     def _search(self, ckey, own: list[Body], others: list[Body], mask, stats: dict, per_link: bool,
-                limit: float = math.inf) -> list:
+                limit: float = math.inf, budget: Budget | None = None) -> list:
         """Per body of ``own``, its closest pair among ``others`` (where ``mask`` allows): a PairResult each when
-        ``per_link``, else only what is closer than ``limit`` and beats the best found so far (None elsewhere)."""
+        ``per_link``, else only what is closer than ``limit`` and beats the best found so far (None elsewhere).
+        With a ``budget`` that runs out, a body not settled gets a lower bound marked inexact (see query)."""
         mem = self._memory.get(ckey)
         okey = tuple(b.slot for b in others)
         if mem is not None and mem[3] == okey:
@@ -591,24 +659,35 @@ class Scene:
             init[~mask] = math.inf  # pairs that are not checked never come up
         rows = init.tolist()
         learned: tuple = ({}, {}, {}, {})
-        inside = self._containment(own, others, mask, memory[3], learned[3], move, stats)
-        out = []
+        inside = self._containment(own, others, mask, memory[3], learned[3], move, stats, budget)
+        out: list = [None] * len(own)
         best = limit
-        for i, a in enumerate(own):
+        # With a budget, the bodies nearest to something (by their smallest bound) get the time first.
+        order = range(len(own)) if budget is None else sorted(range(len(own)), key=lambda i: (min(rows[i]), i))
+        for i in order:
+            a = own[i]
             hit = inside.get(i)
             if hit is not None:
                 r = hit
+                if not r.exact:  # containment not decided in time: 0 is the only safe bound
+                    stats["inexact"] += 1
             else:
-                r = self._link_min(a, others, rows[i], stats, memory, move, learned, math.inf if per_link else best)
+                r = self._link_min(a, others, rows[i], stats, memory, move, learned, math.inf if per_link else best, budget)
             if r is not None and r.distance < best:
                 best = r.distance
-            out.append(r)
+            out[i] = r
+        if budget is not None and budget.spent and move is not None:
+            _carry_over(memory, learned, move)
         # rows now hold every pair's best proven bound of this query
         self._memory[ckey] = (self._Rs.copy(), self._ts.copy(), np.array(rows), okey, learned)
         return out
 
-    def _containment(self, own: list[Body], others: list[Body], mask, carried: dict, outside: dict, move, stats: dict) -> dict:
+    def _containment(self, own: list[Body], others: list[Body], mask, carried: dict, outside: dict, move, stats: dict,
+                     budget: Budget | None = None) -> dict:
         """Own bodies inside a solid other body, or holding one inside them: {row: contact PairResult}.
+
+        With a ``budget`` that runs out, a pair left untested cannot be ruled out: its row gets distance 0
+        marked inexact.
 
         A point of A inside solid B means A and B share a point, whether their surfaces cross or A lies
         wholly inside B; so one vertex (the anchor) per body and direction decides it. An anchor outside
@@ -643,6 +722,10 @@ class Scene:
                         if c > 0.0:
                             outside[key] = c
                             continue
+                if budget is not None and budget.out():
+                    if i not in hits:
+                        hits[i] = _unsettled(0.0, a, b)
+                    break
                 gap, p = math.inf, None
                 for p in anchors[self._anchor_rows[self._index[x.name]]]:
                     gap = min(gap, self._outside(p, y))
@@ -731,7 +814,7 @@ class Scene:
         return np.maximum(m, 0.0, out=m)
 
     def _link_min(self, link: Body, others: list[Body], row: list, stats: dict, memory: tuple, move, learned: tuple,
-                  limit: float = math.inf) -> PairResult | None:
+                  limit: float = math.inf, budget: Budget | None = None) -> PairResult | None:
         # Best-first over bounds that only grow: 0 sphere, 1 hull support gap, then either a
         # certified hull value, a split into parts, or (leaves) the exact BVH distance. A pair
         # is refined only while its bound is the smallest left, so the work stops once the
@@ -743,13 +826,16 @@ class Scene:
         # A link that touched something last query (two parts whose triangles met) asks those two
         # parts first: still touching, 0 is its minimum and nothing else needs looking at.
         # Only pairs closer than ``limit`` are sought: None when there is none (pairs at inf never come up).
+        # A ``budget`` that runs out stops the search before its next step: the smallest bound still open
+        # is then the link's proven lower bound (every open pair's is at least it), reported inexact.
         carried, plans, touched_before = memory[:3]
         bounds, splits, touched = learned[:3]
         push, pop = heapq.heappush, heapq.heappop
         best = limit
         found = None
         hint = touched_before.get(link.slot)
-        if hint is not None and any(o is hint[1].src for o in others):
+        out = budget.out if budget is not None else _never
+        if hint is not None and any(o is hint[1].src for o in others) and not out():
             # only a collision query: parts no longer touching go through the search below
             pt = touching(hint[0], hint[1])
             if pt is not None:
@@ -783,6 +869,22 @@ class Scene:
         tick = whole = len(heap)
         heapq.heapify(heap)
         while heap:
+            if out():
+                # Splits planned by earlier queries cost no geometry: take them, so the bound reported is the parts'
+                # carried bounds rather than their whole pair's looser one (bounded by the size of the part trees).
+                while heap and heap[0][1] == 0 and heap[0][0] < best:
+                    bound, _, _, a, b, _ = heap[0]
+                    plan = plans.get((a.slot, b.slot))
+                    if plan is None or plan[2] >= PLAN_AGE:
+                        break
+                    pop(heap)
+                    split(a, b, bound, plan[0], plan[1], plan[2] + 1)
+                bound, level, _, a, b, hull = heap[0] if heap else (math.inf, 0, 0, None, None, None)
+                if bound < best:
+                    stats["inexact"] += 1
+                    up = found[0] if found is not None else _upper(link, b)
+                    return _unsettled(bound, a, b, up, hull)
+                break
             bound, level, _, a, b, hull = pop(heap)
             if bound >= best:
                 break
@@ -804,6 +906,15 @@ class Scene:
                 continue
             if level == 2:
                 d, p, q = self._exact_cached(a, b, stats)
+                # the exact value is the pair's best lower bound (less rounding): carried into the next query,
+                # less the motion since, it keeps a near pair's bound tight when a budget stops the search early
+                lo = d - 1e-12 * (1.0 + d)
+                if a is link and b.src is b:
+                    j = others.index(b)
+                    if lo > row[j]:
+                        row[j] = lo
+                elif lo > bounds.get((a.slot, b.slot), 0.0):
+                    bounds[(a.slot, b.slot)] = lo
                 if d < best:
                     best, found = d, (d, a, b, p, q)
                     if d == 0.0:
@@ -908,6 +1019,56 @@ class Scene:
                 best = (first, pr)
         res.self_pair = best
         return res
+
+
+def _carry_over(memory: tuple, learned: tuple, move: list) -> None:
+    """A query cut short keeps what the one before proved and it did not get to: every pair bound (and outside
+    bound of a containment test) less the motion since, every split plan and touching pair, where it learned none
+    of its own; so work done in a cycle is never lost, and cut queries converge over the next cycles."""
+    for old, new in ((memory[0], learned[0]), (memory[3], learned[3])):
+        for key, c in old.items():
+            if key not in new:
+                c -= move[key[0]] + move[key[1]]
+                if c > 0.0:
+                    new[key] = c
+    for old, new in ((memory[1], learned[1]), (memory[2], learned[2])):
+        for key, v in old.items():
+            new.setdefault(key, v)
+
+
+def _never() -> bool:
+    return False
+
+
+def _upper(link: Body, other: Body) -> float:
+    """An upper bound of the distance between two whole bodies: between one vertex of each (their first anchors)."""
+    a, b = link.src, other.src
+    d = (a._R @ a.anchor[0] + a._t) - (b._R @ b.anchor[0] + b._t)
+    return float(math.sqrt(d @ d))
+
+
+def _unsettled(bound: float, a: Body, b: Body, upper: float | None = None, hull=None) -> PairResult:
+    """A pair (a part of a link, a part of another body) left open when the budget ran out, at its lower bound.
+
+    Its points are the hull witness points when the pair's hulls were asked, else the two parts'
+    centres: points fixed to each body, for their velocities, not a closest pair.
+    """
+    bound = max(float(bound), 0.0)  # a carried bound less the motion since can fall below 0; no distance does
+    if upper is None:
+        upper = _upper(a, b)
+    if hull is not None:
+        p, q = hull[1], hull[2]
+    else:
+        p, q = a.R @ a.center + a.t, b.R @ b.center + b.t
+    return PairResult(bound, b.name, tuple(map(float, p)), tuple(map(float, q)), False, max(float(upper) - bound, 0.0))
+
+
+def _settle(res: QueryResult, results) -> None:
+    """A query's exact flag and gap from its per-link results (every link's true minimum is at most its upper bound)."""
+    if all(r.exact for r in results):
+        return
+    res.exact = False
+    res.gap = max(min(r.distance + r.gap for r in results) - res.distance, 0.0)
 
 
 def reference_min(a: Body, others: list[Body]) -> PairResult:

@@ -5,6 +5,12 @@ code the services run: a DistanceReport from the joint states (and obstacle pose
 a Closest from its cycle's reports and joints, an Override from its Closest (or the deadline
 tick, or the resume request) at the decider time it carries. Overrides must be bit-identical,
 distances equal to 1e-9 m. The cell comes from the trace itself.
+
+A report whose query ran out of its time budget (``exact`` false) holds proven lower bounds that
+depend on how far the search got in the time it had, which no replay reproduces: it is taken as
+given (the aggregator and decider checks use it as recorded) and checked as a bound, the exact value
+recomputed without a budget being no smaller than each recorded distance (overall, per link and the
+self pair).
 """
 
 from __future__ import annotations
@@ -33,10 +39,13 @@ class CheckResult:
     reports: int = 0
     closest: int = 0
     overrides: int = 0
+    bounds: int = 0  # inexact reports: recomputed exact values >= the recorded bounds
     skipped: dict = field(default_factory=lambda: defaultdict(int))  # outputs whose inputs the trace lacks
 
     def line(self) -> str:
         s = f"replay --check: {self.reports} distance reports, {self.closest} closest, {self.overrides} overrides recomputed and equal"
+        if self.bounds:
+            s += f" ({self.bounds} reports ended on a bound when their budget ran out: each recorded bound <= the exact value recomputed)"
         if self.skipped:
             s += " (not checkable, inputs not in the trace: " + ", ".join(f"{n} {k}" for k, n in sorted(self.skipped.items())) + ")"
         return s
@@ -102,7 +111,11 @@ def _check_workers(cell, msgs, res: CheckResult) -> None:
         w.state.poses = {o: _Pose.of(p) for o, p in ps.items()}
         w.state.last_cycle = rep.cycle - rep.skipped - 1
         got = w.compute()
-        _same_report(topic, rep, got)
+        if rep.exact:
+            _same_report(topic, rep, got)
+        else:
+            _bound_report(topic, rep, got)
+            res.bounds += 1
         res.reports += 1
 
 
@@ -125,6 +138,25 @@ def _same_report(topic: str, want: DistanceReport, got: DistanceReport) -> None:
     for a, b in ((want.point_velocity, got.point_velocity), (want.other_velocity, got.other_velocity)):
         if any(abs(x - y) > FLOAT_TOL * max(1.0, abs(x)) for x, y in zip(a, b)):
             raise Mismatch(topic, want.cycle, f"witness velocity recorded {a}, recomputed {b}")
+
+
+def _bound_report(topic: str, want: DistanceReport, got: DistanceReport) -> None:
+    """A recorded inexact report against the exact one recomputed: the same inputs, every bound at most the exact value."""
+    if got is None:
+        raise Mismatch(topic, want.cycle, "recorded a report, recomputed none")
+    if (got.unknown, got.inputs, got.poses, got.skipped) != (want.unknown, want.inputs, want.poses, want.skipped):
+        raise Mismatch(topic, want.cycle, f"inputs recorded {want.inputs} (unknown {want.unknown}), recomputed {got.inputs} (unknown {got.unknown})")
+    if got.distance < want.distance - DIST_TOL:
+        raise Mismatch(topic, want.cycle, f"bound recorded {want.distance!r} above the exact distance {got.distance!r}")
+    if want.distance + want.gap < got.distance - DIST_TOL:
+        raise Mismatch(topic, want.cycle, f"exact distance {got.distance!r} beyond the recorded bound {want.distance!r} + gap {want.gap!r}")
+    if set(got.links) != set(want.links):
+        raise Mismatch(topic, want.cycle, f"links recorded {sorted(want.links)}, recomputed {sorted(got.links)}")
+    for ln, v in want.links.items():
+        if got.links[ln].distance < v.distance - DIST_TOL:
+            raise Mismatch(topic, want.cycle, f"link {ln} bound recorded {v.distance!r} above the exact {got.links[ln].distance!r}")
+    if want.self_pair is not None and got.self_pair is not None and got.self_pair.distance < want.self_pair.distance - DIST_TOL:
+        raise Mismatch(topic, want.cycle, f"self pair bound recorded {want.self_pair.distance!r} above the exact {got.self_pair.distance!r}")
 
 
 # ----------------------------------------------------------------------------- aggregator

@@ -7,9 +7,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.messages import DistanceReport, JointState, LinkDistance, ObstaclePose, SelfPair
-from services.common.cell import Cell, quat_matrix, shard_links
+from services.common.cell import Cell, quat_matrix, query_budget_ns, shard_links
 from services.common.cycles import AheadGuard
-from services.common.engine import Scene
+from services.common.engine import Budget, Scene
 
 
 def shard_name(k: int, n: int) -> str:
@@ -84,6 +84,7 @@ class Worker:
         self._limits = {r.id: [(j.lower - self.LIMIT_MARGIN, j.upper + self.LIMIT_MARGIN, self.SPEED_FACTOR * max(j.velocity, 1.0), j.name)
                                for j in r.joints] for r in cell.robots}
         self._ahead = AheadGuard(cell.rate_hz)
+        self.budget_ns = query_budget_ns(cell)
 
     def on_joints(self, msg: JointState, now_ns: int = 0) -> str | None:
         """Take a joint state; returns why it was refused, or None."""
@@ -149,12 +150,15 @@ class Worker:
     def compute(self, timer=lambda: 0) -> DistanceReport | None:
         """The report for the newest cycle of our robot's joints, or None if it was already done.
 
-        ``timer`` (ns) only measures compute time; the result does not depend on it.
+        ``timer`` (ns) measures compute time and is the clock of the query's time budget (the cell's, from
+        the start of this call): a query that runs out of it reports a proven lower bound (exact false).
+        The default clock never advances, so the result is the exact one (tests, replay --check).
         """
         own = self.state.joints.get(self.robot)
         if own is None or own.cycle <= self.state.last_cycle:
             return None
         t0 = timer()
+        budget = Budget.of(timer, self.budget_ns, t0)
         cycle, stamp = own.cycle, own.stamp_ns
         unknown = []
         inputs: dict[str, int] = {}
@@ -184,7 +188,7 @@ class Worker:
                 self.scene.set_obstacle(oid, pose.T)
                 poses[oid] = pose.stamp_ns
         try:
-            res = self.scene.query(self.robot, self.links)
+            res = self.scene.query(self.robot, self.links, budget)
         except ValueError:
             # nothing known to measure against: report contact so that nothing downstream speeds up
             res = None
@@ -219,6 +223,8 @@ class Worker:
             poses=poses,
             self_pair=self._self_pair(used[self.robot], res.self_pair),
             positions=tuple(own.positions),
+            exact=res.exact,
+            gap=res.gap,
         )
 
     def _self_pair(self, js: JointState, found) -> SelfPair | None:

@@ -86,7 +86,7 @@ def run(args) -> int:
             refuse(worker.state.last_refusal, where, why)
 
     print(f"worker {args.robot} shard {worker.shard} ready: {len(worker.links)} links", flush=True)
-    reports = 0
+    reports = inexact = 0
     held: deque[tuple[int, int]] = deque(maxlen=20_000)  # (own joints received -> report published, compute), the latest
     try:
         wait = 0.2
@@ -102,6 +102,7 @@ def run(args) -> int:
                 rep = worker.compute(time.perf_counter_ns)
                 out.put(key, rep)
                 reports += 1
+                inexact += not rep.exact
                 held.append((time.monotonic_ns() - t_in, rep.compute_ns))
                 wait = 0.2
             elif worker.ready(None):
@@ -124,5 +125,6 @@ def run(args) -> int:
         a = np.array(list(held)[len(held) // 10:] or list(held), dtype=float) / 1e6
         timing = (f"; in the worker p50 {np.median(a[:, 0]):.2f} ms p99 {np.percentile(a[:, 0], 99):.2f} ms"
                   f" (compute p50 {np.median(a[:, 1]):.2f} ms)")
-    print(f"worker {args.robot}/{worker.shard}: {reports} reports, {refusals.total} inputs refused{timing}", flush=True)
+    print(f"worker {args.robot}/{worker.shard}: {reports} reports ({inexact} ended on a bound, budget "
+          f"{worker.budget_ns / 1e6:.2f} ms), {refusals.total} inputs refused{timing}", flush=True)
     return 0

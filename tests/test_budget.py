@@ -1,0 +1,302 @@
+"""The anytime engine: a query whose time budget runs out reports a proven lower bound, marked inexact, and
+everything downstream (worker, aggregator, decider, replay --check) acts on it safely.
+
+Time is an input: every budget here runs on a fake clock that advances one step per look at it, so
+"the budget runs out after N steps" is exact and repeatable; nothing here measures time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import msgspec
+import numpy as np
+import pytest
+
+from conftest import PANEL, ROOT, TWO_ARM
+from protocol.messages import Closest, DistanceReport, decode, encode
+from services.aggregator.core import Aggregator
+from services.common.cell import CellError, load_cell, parse_cell, query_budget_ns
+from services.common.engine import Budget, Scene
+from services.common.program import trajectory
+from services.decider.core import Decider
+from services.replay.check import Mismatch, _bound_report
+from services.worker.core import Worker
+
+TOL = 1e-9
+MS = 1_000_000
+
+
+def steps(n: int) -> Budget:
+    """A budget that runs out at the n-th look at its clock (n = 0: spent before the query starts)."""
+    c = itertools.count()
+    return Budget(lambda: next(c), n)
+
+
+def stepper():
+    """A clock (ns) for Worker.compute: one ns per look."""
+    c = itertools.count()
+    return lambda: next(c)
+
+
+@pytest.fixture(scope="module")
+def two_arm():
+    return load_cell(TWO_ARM)
+
+
+@pytest.fixture(scope="module")
+def cycles(two_arm):
+    """Consecutive 100 Hz cycles of both programs through the approach, the contact and the parting of the arms."""
+    trajs = {r.id: trajectory(r) for r in two_arm.robots}
+    return [{r.id: trajs[r.id].position(t) for r in two_arm.robots} for t in np.arange(3.4, 4.8, 0.01)]
+
+
+def assert_bound(res, ref, fresh):
+    """``res`` never above the exhaustive minima (``ref``) nor a fresh scene's exact answer; exact parts equal them."""
+    for ln, r in ref.links.items():
+        g = res.links[ln]
+        assert 0.0 <= g.distance <= r.distance + TOL and g.distance <= fresh.links[ln].distance + TOL, (ln, g, r)
+        assert g.gap >= 0.0
+        assert g.distance + g.gap >= r.distance - TOL, (ln, g, r)  # the gap reaches the true value
+        if g.exact:
+            assert abs(g.distance - r.distance) <= TOL and g.gap == 0.0, (ln, g, r)
+    assert res.distance <= ref.distance + TOL and res.distance + res.gap >= ref.distance - TOL
+    assert res.exact == (all(g.exact for g in res.links.values()) and (res.self_pair is None or res.self_pair[1].exact))
+    if res.exact:
+        assert res.gap == 0.0 and abs(res.distance - ref.distance) <= TOL
+    if res.self_pair is not None and fresh.self_pair is not None:
+        assert res.self_pair[1].distance <= fresh.self_pair[1].distance + TOL
+
+
+def test_an_exhausted_budget_reports_a_bound_never_above_the_exact_distance(two_arm, cycles):
+    scene = Scene(two_arm)  # carries its bounds from cycle to cycle, as a worker's does
+    exact_scene = Scene(two_arm)  # the same cycles, never cut
+    inexact = exact = 0
+    for k, q in enumerate(cycles):
+        for rid, qq in q.items():
+            scene.set_robot(rid, qq)
+            exact_scene.set_robot(rid, qq)
+        for r in two_arm.robots:
+            res = scene.query(r.id, budget=steps((k * 7) % 160))
+            fresh = exact_scene.query(r.id)
+            ref = scene.exhaustive(r.id) if k % 10 == 0 else fresh
+            assert_bound(res, ref, fresh)
+            inexact += not res.exact
+            exact += res.exact
+    assert inexact > 50 and exact > 5  # both kinds came up
+
+
+def test_every_cut_of_one_query_is_a_bound(two_arm, cycles):
+    """One near-miss query, cut after 0, 1, 2, ... steps until it completes: each answer is a proven lower bound
+    naming the pair it comes from, and the last is the exact one."""
+    q = cycles[len(cycles) // 2]
+    ref_scene = Scene(two_arm)
+    for rid, qq in q.items():
+        ref_scene.set_robot(rid, qq)
+    for r in two_arm.robots:
+        ref = ref_scene.exhaustive(r.id)
+        fresh = ref_scene.query(r.id)
+        scene = Scene(two_arm)
+        for rid, qq in q.items():
+            scene.set_robot(rid, qq)
+        n = 0
+        while True:
+            scene.forget()  # cold, every time: the cut alone decides the answer
+            res = scene.query(r.id, budget=steps(n))
+            assert_bound(res, ref, fresh)
+            if res.exact:
+                break
+            link = res.links[res.link]
+            assert link.other == res.other and res.other in scene.whole  # the other body the bound came from
+            n += 1
+            assert n < 2000
+        assert n > 3 and res.as_json() == fresh.as_json()
+
+
+def test_a_spent_budget_still_answers_from_the_first_bounds(two_arm, cycles):
+    scene = Scene(two_arm)
+    for rid, qq in cycles[0].items():
+        scene.set_robot(rid, qq)
+    res = scene.query("ur10", budget=steps(0))
+    ref = scene.exhaustive("ur10")
+    assert not res.exact and res.stats["hull"] == 0 and res.stats["exact"] == 0  # nothing was computed
+    assert all(not g.exact for g in res.links.values())
+    fresh = Scene(two_arm)
+    for rid, qq in cycles[0].items():
+        fresh.set_robot(rid, qq)
+    assert_bound(res, ref, fresh.query("ur10"))
+
+
+def test_an_inexact_answer_is_not_kept_and_the_next_query_carries_on(two_arm, cycles):
+    scene = Scene(two_arm)
+    for rid, qq in cycles[40].items():
+        scene.set_robot(rid, qq)
+    cut = scene.query("ur5", budget=steps(5))
+    assert not cut.exact
+    again = scene.query("ur5")  # nothing moved: an exact answer is still computed, from the bounds kept
+    assert again.exact and again is not cut
+    assert scene.query("ur5") is again  # an exact one is kept
+
+
+def test_containment_not_decided_in_time_is_contact(two_arm):
+    """A link whose anchor sits inside a solid obstacle: an untested containment can only be bound by 0."""
+    scene = Scene(two_arm)
+    r = two_arm.robot("ur5")
+    scene.set_robot("ur5", r.program.waypoints[0].q)
+    T = np.eye(4)
+    T[:3, 3] = scene.robot_poses("ur5")["forearm_link"][:3, 3]
+    scene.set_obstacle("block", T)  # the block swallows the forearm's origin
+    exact = scene.query("ur5")
+    assert exact.distance == 0.0 and exact.exact
+    scene.forget()
+    cut = scene.query("ur5", budget=steps(0))
+    assert cut.distance == 0.0 and not cut.exact and cut.stats["inside"] == 0
+    assert all(g.distance <= exact.links[ln].distance + TOL for ln, g in cut.links.items())
+
+
+def test_the_self_search_can_end_on_a_bound():
+    """tests/data/fold.yaml brings a UR10's torch to its own upper arm: cut anywhere, the self pair reported is a
+    bound of the exact one, and some cuts fall in the self search (the world search done, the own pairs not)."""
+    cell = load_cell(ROOT / "tests" / "data" / "fold.yaml")
+    rid = cell.robots[0].id
+    traj = trajectory(cell.robots[0])
+    scene = Scene(cell)
+    seen = checked = 0
+    for tau in np.linspace(0.0, traj.duration, 16):
+        scene.set_robot(rid, traj.position(tau))
+        scene.forget()
+        fresh = scene.query(rid)
+        if fresh.self_pair is None:
+            continue
+        ex = scene.exhaustive(rid).self_pair[1].distance
+        checked += 1
+        for n in range(0, 300, 3):
+            scene.forget()
+            res = scene.query(rid, budget=steps(n))
+            if res.self_pair is not None:
+                s = res.self_pair[1]
+                assert s.distance <= ex + TOL and s.distance + s.gap >= ex - TOL
+                if not s.exact:
+                    assert not res.exact
+                    seen += all(g.exact for g in res.links.values())
+            if res.exact:
+                assert res.self_pair is not None and abs(res.self_pair[1].distance - ex) <= TOL
+                break
+    assert checked > 2 and seen > 0
+
+
+# ----------------------------------------------------------------------------- the cell's budget
+
+
+def test_the_budget_defaults_to_a_share_of_the_period_and_can_be_set(two_arm):
+    assert query_budget_ns(two_arm) == 4 * MS  # 40 % of 10 ms
+    assert query_budget_ns(dataclasses.replace(two_arm, rate_hz=250.0)) == 1_600_000
+    text = open(TWO_ARM).read().replace("policy:\n", "policy:\n  budget_ms: 2.5\n", 1)
+    assert "budget_ms" in text
+    cell = parse_cell(text, TWO_ARM, ROOT / "cells")
+    assert query_budget_ns(cell) == 2_500_000
+
+
+@pytest.mark.parametrize("value, problem", [("0", "must be > 0"), ("-1", "must be > 0"), ("fast", "expected a number"),
+                                            ("12", "more than the cycle period (10 ms at rate_hz 100)")])
+def test_a_bad_budget_is_an_error_naming_it(value, problem):
+    text = open(TWO_ARM).read().replace("policy:\n", f"policy:\n  budget_ms: {value}\n", 1)
+    with pytest.raises(CellError, match=r"policy\.budget_ms") as e:
+        parse_cell(text, TWO_ARM, ROOT / "cells")
+    assert problem in str(e.value)
+
+
+# ----------------------------------------------------------------------------- downstream
+
+
+def _js(cell, robot, cycle, q, qd):
+    from protocol.messages import JointState
+
+    return JointState(cell=cell.name, robot=robot, cycle=cycle, stamp_ns=10**12 + cycle * 10 * MS, received_ns=10**12 + cycle * 10 * MS,
+                      positions=tuple(map(float, q)), velocities=tuple(map(float, qd)), override=1.0, state="RUN")
+
+
+def _reports(cell, q, clock_steps: int | None):
+    """The worker's report of each robot at joints ``q`` (ur5 moving toward the ur10), its budget cut after
+    ``clock_steps`` looks at its clock (None: no budget)."""
+    out = {}
+    for r in cell.robots:
+        w = Worker(cell, r.id, scene=Scene(cell))
+        w.budget_ns = clock_steps if clock_steps is not None else w.budget_ns
+        for rr in cell.robots:
+            qd = [0.3] + [0.0] * (len(q[rr.id]) - 1) if rr.id == "ur5" else [0.0] * len(q[rr.id])
+            w.on_joints(_js(cell, rr.id, 7, q[rr.id], qd))
+        out[r.id] = w.compute(stepper()) if clock_steps is not None else w.compute()
+    return out
+
+
+def test_the_worker_reports_the_bound_and_the_wire_carries_it(two_arm, cycles):
+    q = cycles[len(cycles) // 2]
+    exact = _reports(two_arm, q, None)
+    cut = _reports(two_arm, q, 4)
+    for rid, rep in cut.items():
+        assert not rep.exact and rep.gap >= 0.0
+        assert rep.distance <= exact[rid].distance + TOL <= rep.distance + rep.gap + 2 * TOL
+        for ln, v in rep.links.items():
+            assert v.distance <= exact[rid].links[ln].distance + TOL
+        back = decode(encode(rep), DistanceReport)
+        assert back == rep and back.exact is False
+        # replay --check takes it as a bound of the exact report it recomputes ...
+        _bound_report("k", rep, exact[rid])
+        # ... and refuses a "bound" above the exact value
+        with pytest.raises(Mismatch, match="above the exact"):
+            _bound_report("k", msgspec.structs.replace(rep, distance=exact[rid].distance + 1e-3), exact[rid])
+    # a report of the previous version, without the fields, decodes as exact
+    raw = msgspec.json.decode(encode(exact["ur5"]))
+    del raw["exact"], raw["gap"]
+    assert decode(msgspec.json.encode(raw), DistanceReport).exact is True
+
+
+def test_the_aggregator_passes_the_bound_on_with_a_conservative_approach(two_arm, cycles):
+    q = cycles[len(cycles) // 2]
+    rep = _reports(two_arm, q, 4)["ur5"]
+    agg = Aggregator(two_arm, deadline_ns=10 * MS)
+    (c,), _ = agg.on_report(rep, 10**12)
+    assert isinstance(c, Closest) and c.complete and not c.exact and c.gap == rep.gap and c.distance == rep.distance
+    rel = np.linalg.norm(np.array(rep.point_velocity) - np.array(rep.other_velocity))
+    assert c.approach_speed == pytest.approx(rel)  # no separation direction from a bound: all of it counts as closing
+    exact = _reports(two_arm, q, None)["ur5"]
+    (e,), _ = Aggregator(two_arm, deadline_ns=10 * MS).on_report(exact, 10**12)
+    assert e.exact and e.gap == 0.0
+
+
+def _closest(cell, d, cycle, exact=True, gap=0.0, speed=0.2):
+    return Closest(cell=cell.name, robot="ur5", cycle=cycle, stamp_ns=10**12 + cycle * 10 * MS, distance=d, link="forearm_link",
+                   other="ur10:forearm_link", point=(0.0, 0.0, 0.0), other_point=(d, 0.0, 0.0), point_velocity=(speed, 0.0, 0.0),
+                   other_velocity=(0.0, 0.0, 0.0), approach_speed=speed, link_speed=speed, link_accel=0.0, link_jerk=0.0,
+                   complete=True, exact=exact, gap=gap)
+
+
+def test_the_decider_acts_on_a_bound_as_on_a_distance(two_arm):
+    """A bound is decided on unchanged: the same override as an exact distance of that value, a HOLD at d_min."""
+    p = two_arm.policy
+    for d in (p.d_max + 0.1, (p.d_min + p.d_max) / 2, p.d_min + 0.01, p.d_min):
+        got = []
+        for exact in (True, False):
+            dec = Decider(two_arm, start_ns=10**12)
+            dec.on_closest(_closest(two_arm, p.d_max + 0.2, 0), 10**12 + 3 * MS)
+            (o,) = dec.on_closest(_closest(two_arm, d, 1, exact=exact, gap=0.0 if exact else 0.05), 10**12 + 13 * MS)
+            got.append(o)
+        assert encode(got[0]) == encode(got[1]), (d, got)
+        if d <= p.d_min:
+            assert got[1].hold and got[1].value == 0.0
+        elif d < p.d_max:
+            assert got[1].value < 1.0 and got[1].reason == "warning"
+
+
+def test_the_panel_cell_cut_is_a_bound_too():
+    cell = load_cell(PANEL)
+    scene = Scene(cell)
+    r = cell.robots[0]
+    traj = trajectory(r)
+    for k, tau in enumerate(np.linspace(0.0, traj.duration, 12)):
+        scene.set_robot(r.id, traj.position(tau))
+        res = scene.query(r.id, budget=steps(3 + k))
+        ref = scene.exhaustive(r.id)
+        assert_bound(res, ref, scene.query(r.id))
