@@ -1,37 +1,35 @@
-"""The closed-loop proof: `cellguard run` with every real process, the simulator's ground truth as the judge."""
+"""The closed-loop proof: `cellguard run` with every real process, judged by the independent oracle over every
+simulator tick of the recorded run (tests/closedloop.py), and by the run's own summary beside it."""
 
-import json
 import subprocess
 import sys
 
 import pytest
 
+from closedloop import TOL, judge, overrides, run, truth_ticks
 from conftest import PANEL, ROOT, TWO_ARM, free_port
 from services.common.cell import load_cell
 
-TOL = 0.005  # m below d_min: the robot brakes along its path after the HOLD decision
-
-
-def run(*args, timeout=240):
-    cmd = [sys.executable, "-m", "services.cli", "run", *args, "--listen", f"tcp/127.0.0.1:{free_port()}", "--json"]
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
-    assert out.returncode == 0, out.stderr[-3000:]
-    return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
+FOLD = str(ROOT / "tests" / "data" / "fold.yaml")
 
 
 @pytest.mark.parametrize("cell", [TWO_ARM, PANEL], ids=["two_arm", "panel"])
-def test_without_avoidance_the_programs_collide(cell):
-    s, _ = run(cell, "--no-avoidance")
+def test_without_avoidance_the_programs_collide(cell, tmp_path):
+    s, _ = run(cell, "--no-avoidance", record=tmp_path / "t.mcap")
     assert s["avoidance"] is False
     assert min(r["min_true_distance"] for r in s["robots"].values()) == 0.0
     assert all(r["finished"] and r["holds"] == 0 for r in s["robots"].values())
+    # the oracle agrees: not above 1 mm (it proves the bound, so "not proven" means it found a tick below)
+    verdict = judge(cell, tmp_path / "t.mcap", 0.001, self_threshold=0.0)
+    assert not all(v["proven_above"] for v in verdict.values()), verdict
+    assert min(v["min_distance"] for v in verdict.values()) <= 0.001
 
 
 @pytest.mark.parametrize("policy", ["constant", "adaptive"])
 @pytest.mark.parametrize("cell", [TWO_ARM, PANEL], ids=["two_arm", "panel"])
-def test_with_avoidance_no_contact_and_the_programs_finish(cell, policy):
+def test_with_avoidance_no_contact_and_the_programs_finish(cell, policy, tmp_path):
     d_min = load_cell(cell).policy.d_min
-    s, err = run(cell, "--policy", policy)
+    s, err = run(cell, "--policy", policy, record=tmp_path / "t.mcap")
     assert s["avoidance"] is True and s["policy"] == policy
     for rid, r in s["robots"].items():
         assert r["min_true_distance"] >= d_min - TOL, (rid, r)
@@ -39,14 +37,56 @@ def test_with_avoidance_no_contact_and_the_programs_finish(cell, policy):
         assert r["min_override"] < 1.0  # avoidance did act
     assert s["cycles"] > 100
     assert s["latency_ms"]["p50"] is not None and s["latency_ms"]["p50"] > 0
+    # judged from outside: every tick of the trace, no gap, proven above d_min - TOL (own links: no contact)
+    ticks = truth_ticks(tmp_path / "t.mcap")
+    assert s["truth"]["gaps"] == 0 and abs(s["truth"]["ticks"] - len(ticks)) <= 5
+    # the trace's ticks hold the whole motion: from before any robot moved to after every program ended
+    c = load_cell(cell)
+    for r in c.robots:
+        assert ticks[0][1][r.id] == pytest.approx(r.program.waypoints[0].q, abs=1e-12), r.id
+        assert ticks[-1][1][r.id] == pytest.approx(r.program.waypoints[-1].q, abs=1e-9), r.id
+    verdict = judge(cell, tmp_path / "t.mcap", d_min - TOL, self_threshold=0.0)
+    for rid, v in verdict.items():
+        assert v["proven_above"] and v["ticks"] == len(ticks), (rid, v)
+        # the run's own minimum is over every tick; the oracle's smallest value at the ticks it computed can only be
+        # at or above it (were the run's engine to overstate a distance, this would catch it)
+        assert v["min_other_distance"] >= s["robots"][rid]["min_true_distance"] - 1e-6, (rid, v, s["robots"][rid])
+        if v["min_self_distance"] is not None and s["robots"][rid]["min_self_distance"] is not None:
+            assert v["min_self_distance"] >= s["robots"][rid]["min_self_distance"] - 1e-6, (rid, v, s["robots"][rid])
+
+
+def test_a_robot_folding_into_itself_is_held_before_contact(tmp_path):
+    """A UR10's torch folds into its own upper arm: contact without avoidance, held short of it with."""
+    s, _ = run(FOLD, "--no-avoidance")
+    assert s["robots"]["ur10"]["min_self_distance"] == 0.0 and s["robots"]["ur10"]["finished"]
+    s, _ = run(FOLD, "--duration", "6", record=tmp_path / "t.mcap")
+    r = s["robots"]["ur10"]
+    assert not r["finished"] and r["holds"] >= 1 and r["min_self_distance"] > 0.0, r
+    assert r["waiting"] == "blocked by ur10:tool" or r["waiting"] == "blocked by ur10:upper_arm_link", r
+    # the hold it ends in (every Override from the first of that last hold on) names the folding pair
+    ovs = overrides(tmp_path / "t.mcap", "ur10")
+    last_free = max(k for k, o in enumerate(ovs) if not o["hold"])
+    final = ovs[last_free + 1:]
+    assert len(final) > 50 and all(o["hold"] and o["reason"] == "hold" for o in final), [o["reason"] for o in final][:5]
+    assert all(o["cause"] in ("ur10:tool", "ur10:upper_arm_link") for o in final), {o["cause"] for o in final}
+    verdict = judge(FOLD, tmp_path / "t.mcap", 0.02, self_threshold=1e-4)  # the post is 2 m away
+    assert verdict["ur10"]["proven_above"], verdict
+    # the figures state the same cost of safety, from the trace's own joint states
+    from services.tools.plot import cost_text, series
+
+    fig = series(str(tmp_path / "t.mcap"))["robots"]["ur10"]
+    assert abs(fig["cost"].held_ns / 1e9 - r["held_s"]) < 0.1 and fig["nominal_s"] == r["nominal_time_s"]
+    assert cost_text(fig).startswith("not finished (alone at full speed 4.00 s), held ")
 
 
 def test_summary_shape_and_duration():
     s, err = run(TWO_ARM, "--duration", "2")
-    assert set(s) == {"cell", "policy", "avoidance", "cycles", "latency_ms", "robots"}
+    assert set(s) == {"cell", "policy", "avoidance", "cycles", "latency_ms", "truth", "robots"}
     assert set(s["latency_ms"]) == {"p50", "p99"}
+    assert set(s["truth"]) == {"ticks", "gaps", "computed"} and s["truth"]["gaps"] == 0 and s["truth"]["ticks"] > 500
     for r in s["robots"].values():
-        assert set(r) == {"min_true_distance", "min_override", "holds", "finished", "program_time_s"}
+        assert set(r) == {"min_true_distance", "min_self_distance", "min_override", "holds", "finished", "program_time_s",
+                          "nominal_time_s", "held_s", "slowed_s", "holds_why", "waiting"}
         assert r["finished"] is False and r["program_time_s"] is None  # stopped after 2 s, programs take longer
     assert "cycle" in err  # live progress went to stderr with --json
 

@@ -326,6 +326,9 @@ class Decider:
                     r.hold_kind = None
                     r.value = min(self.restart_value, r.before_fault) if was_fault else self.restart_value
                     return [self._emit(r, zone, now_ns)]
+                if sp is not None and not s_clear and cause != sp.other:
+                    # still held by its own links (inside their hysteresis): say so, not the far pair
+                    r.distance, r.d_min, r.d_max, r.cause = max(float(sp.distance), 0.0), s_min, float(s_max), sp.other
             r.value = 0.0
             return [self._emit(r, "hold", now_ns)]
 
