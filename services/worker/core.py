@@ -86,6 +86,12 @@ class Worker:
         self._ahead = AheadGuard(cell.rate_hz)
         self.budget_ns = query_budget_ns(cell)
 
+    def warm_up(self) -> None:
+        """One exact query at the programs' first waypoints (the scene starts there), with no budget: the first query
+        of a fresh scene builds what later ones reuse and would overrun a cycle's budget, ending on a loose bound
+        (a HOLD at start-up for nothing); robots start at their first waypoints, so it is often the answer too."""
+        self.scene.query(self.robot, self.links)
+
     def on_joints(self, msg: JointState, now_ns: int = 0) -> str | None:
         """Take a joint state; returns why it was refused, or None."""
         if msg.cell != self.cell.name or msg.robot not in self._joint_counts:

@@ -85,6 +85,7 @@ def run(args) -> int:
         if why:
             refuse(worker.state.last_refusal, where, why)
 
+    worker.warm_up()
     print(f"worker {args.robot} shard {worker.shard} ready: {len(worker.links)} links", flush=True)
     reports = inexact = 0
     held: deque[tuple[int, int]] = deque(maxlen=20_000)  # (own joints received -> report published, compute), the latest
