@@ -8,7 +8,7 @@ import time
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import DistanceReport, decode
-from services.common.cell import CellError, load_cell
+from services.common.cell import CellError
 from services.common.loglimit import Refusals
 from services.common.zenoh_io import Inbox, Outbox, add_zenoh_arguments, warn, instance_id, liveliness_token, open_session, stop_flag
 
@@ -26,19 +26,12 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from services.aggregator.core import Aggregator
 
-    session = None
-    try:
-        if args.cell_from_network:
-            session = open_session(args)
-            from services.common.cellshare import fetch
+    from services.common.cellshare import service_cell
 
-            cell = fetch(session, args.cell)
-        else:
-            cell = load_cell(args.cell)
+    try:
+        cell, session = service_cell(args)
     except CellError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        if session is not None:
-            session.close()
         return 2
     # Four cycles: a worker that skips a cycle (it always works on the newest) still lands in time.
     deadline_s = (args.deadline_ms / 1000.0) if args.deadline_ms else 4.0 / cell.rate_hz

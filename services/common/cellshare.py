@@ -94,3 +94,21 @@ def fetch(session, cell_name: str, timeout_s: float = 5.0) -> Cell:
         if reply.ok is not None:
             return unbundle(reply.ok.payload.to_bytes())
     raise CellError(f"no answer on {key} within {timeout_s:g} s: is `cellguard run` (or `cellguard router --cell FILE`) running and reachable?")
+
+
+def service_cell(args) -> tuple[Cell, object | None]:
+    """The cell a service runs: read from ``args.cell``, or with ``--cell-from-network`` fetched over a session it
+    opens from ``args`` (returned for the service to go on with; None otherwise). A CellError names the problem;
+    the session is closed then."""
+    if not getattr(args, "cell_from_network", False):
+        from services.common.cell import load_cell
+
+        return load_cell(args.cell), None
+    from services.common.zenoh_io import open_session
+
+    session = open_session(args)
+    try:
+        return fetch(session, args.cell), session
+    except CellError:
+        session.close()
+        raise

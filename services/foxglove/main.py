@@ -35,22 +35,15 @@ def _err(msg: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.common.cell import CellError, load_cell
+    from services.common.cell import CellError
     from services.common.zenoh_io import open_session
 
-    session = None
-    try:
-        if args.cell_from_network:
-            from services.common.cellshare import fetch
+    from services.common.cellshare import service_cell
 
-            session = open_session(args)
-            cell = fetch(session, args.cell)
-        else:
-            cell = load_cell(args.cell)
+    try:
+        cell, session = service_cell(args)
     except CellError as exc:
         _err(f"error: {exc}")
-        if session is not None:
-            session.close()
         return 2
     import foxglove
 

@@ -43,18 +43,14 @@ def run(args: argparse.Namespace) -> int:
         except argparse.ArgumentTypeError as exc:
             _err(f"error: ROS_DOMAIN_ID: {exc}")
             return 2
-    from services.common.cell import CellError, load_cell
+    from services.common.cell import CellError
     from services.common.zenoh_io import open_session
+
+    from services.common.cellshare import service_cell
 
     session = None
     try:
-        if args.cell_from_network:
-            from services.common.cellshare import fetch
-
-            session = open_session(args)
-            cell = fetch(session, args.cell)
-        else:
-            cell = load_cell(args.cell)
+        cell, session = service_cell(args)
         from services.ros2.core import Ros2Bridge
 
         bridge = Ros2Bridge(cell)

@@ -9,7 +9,7 @@ from collections import deque
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import JointState, ObstaclePose, decode
-from services.common.cell import CellError, load_cell
+from services.common.cell import CellError
 from services.common.loglimit import Refusals
 from services.common.zenoh_io import Inbox, Outbox, add_zenoh_arguments, warn, instance_id, liveliness_token, open_session, stop_flag
 
@@ -32,15 +32,11 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    from services.common.cellshare import service_cell
+
     session = None
     try:
-        if args.cell_from_network:
-            session = open_session(args)
-            from services.common.cellshare import fetch
-
-            cell = fetch(session, args.cell)
-        else:
-            cell = load_cell(args.cell)
+        cell, session = service_cell(args)
         cell.robot(args.robot)
         worker = Worker(cell, args.robot, shard)
     except (CellError, KeyError, ValueError) as exc:
