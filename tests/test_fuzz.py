@@ -98,6 +98,8 @@ def test_a_storm_of_bad_inputs_is_refused_counted_and_moves_nothing(spawn, route
         w.wait(lambda: any(c.robot == free and not c.hold for c in w.commands), "the free robot released")
         with w.lock:
             before = len([o for o in w.overrides if o.robot == free and o.policy != "fuzz"])
+            # what the gateway refused before the storm (the decider's start-up holds, for cycles before its first)
+            baseline = {"gateway": max(c.rejected for c in w.commands)}
         out = subprocess.run([sys.executable, "bench/fuzz_services.py", cell_path, "--connect", router, "--count", "4000", "--rate", "800",
                               "--seed", "7", "--json"], cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
@@ -122,8 +124,8 @@ def test_a_storm_of_bad_inputs_is_refused_counted_and_moves_nothing(spawn, route
         counted |= fz.refusals(text)
     sent = {s: sum(n.values()) for s, n in rep["by_service"].items()}
     for name in ("gateway", "aggregator", "decider", f"worker {held}/0of1", f"worker {free}/0of1"):
-        got, want = counted[name]["total"], sent[name.split()[0]]
-        # a few are the cell's own (the decider's start-up holds before the gateway's first cycle, a late report)
+        got, want = counted[name]["total"] - baseline.get(name, 0), sent[name.split()[0]]
+        # a few more may be the cell's own (a report that came after its cycle went out incomplete)
         assert want <= got <= want + 20 + want // 50, (name, got, want, counted[name])
     # the held robot: every command HOLD, and the simulator never saw it move
     cmds = [c for c in w.commands if c.robot == held]
