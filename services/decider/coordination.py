@@ -166,13 +166,14 @@ class Coordinator:
             out.append(k)
         return np.array(out, dtype=int)
 
-    def yield_to(self, robot: str) -> str | None:
-        """The robot this one must wait for now, or None."""
+    def yield_to(self, robot: str, stuck=()) -> str | None:
+        """The robot this one must wait for now, or None. ``stuck``: robots held where they are (blocked): waiting
+        for them could be for good, so nobody does; should one go on later, the distance policy keeps them apart."""
         if len(self.robots) < 2:
             return None
         kb = self.progress[robot]
         ahead = self._ahead(robot)
-        for other in sorted((o for o in self.robots if o != robot), key=lambda o: self.priority[o]):
+        for other in sorted((o for o in self.robots if o != robot and o not in stuck), key=lambda o: self.priority[o]):
             C = self.conflict[(robot, other)]
             ka = self.progress[other]
             if C[kb, ka:].any():

@@ -297,7 +297,8 @@ class Decider:
         if self.coordinator is not None:
             if msg.positions:
                 self.coordinator.observe(msg.robot, msg.positions)
-            wait_for = self.coordinator.yield_to(msg.robot)
+            stuck = [o.id for o in self._robots.values() if o.id != r.id and o.hold_kind == "distance"]
+            wait_for = self.coordinator.yield_to(msg.robot, stuck)
         if r.hold_kind == "yield":
             if wait_for is not None and not below:
                 r.value, r.cause = 0.0, wait_for
