@@ -25,6 +25,7 @@ VERBS = {
     "ros2": ("services.ros2.main", "the cell as ROS 2 topics (rmw_zenoh): joint states, closest markers, overrides, states; resume"),
     "plot": ("services.tools.plot", "PNG figures of distance, d_max and override over time from a trace"),
     "router": ("services.router", "a Zenoh router for the services to meet at"),
+    "bench": ("services.tools.bench", "the figures side by side: engine vs exhaustive, joints -> Closest, the loop at 100-500 Hz, recorder, scaling"),
 }
 
 

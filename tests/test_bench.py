@@ -1,63 +1,73 @@
-"""The README's benchmark commands run and print their numbers (short runs: numbers here are not judged, only produced).
-
-Benchmarks measure; these tests only check that each one works end to end on the real
-processes, with the few checks a benchmark makes itself (the engine's exactness, no loss).
-"""
+"""`cellguard bench --quick --json` runs every part end to end on the real processes and prints one JSON object of the
+documented shape (numbers here are not judged, only produced), with the checks a benchmark makes itself: the engine's
+answers equal the exhaustive loop's (bounds never above it), the recorder loses nothing."""
 
 from __future__ import annotations
 
-import re
+import json
 import subprocess
 import sys
 
-from conftest import PANEL, ROOT
+import pytest
 
-NUM = r"([0-9]+\.[0-9]+) ms"
+from conftest import ROOT
 
-
-def bench(*args, timeout=240):
-    out = subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
-    assert out.returncode == 0, (out.stdout[-2000:], out.stderr[-2000:])
-    return out.stdout
+NUM = (int, float)
 
 
-def test_engine_bench_is_exact_and_prints_both_robots():
-    out = bench("bench/bench_engine.py", "--rate", "5", "--exhaustive-every", "3")
-    for rid in ("ur5", "ur10"):
-        row = next(ln for ln in out.splitlines() if ln.strip().startswith(rid))
-        assert re.search(rf"engine median {NUM}\s+p99 {NUM}", row), row
-    worst = float(re.search(r"worst \|engine - exhaustive\| over all per-link minima: (\S+) m", out).group(1))
-    assert worst <= 1e-9
+@pytest.fixture(scope="module")
+def quick():
+    out = subprocess.run([sys.executable, "-m", "services.cli", "bench", "--quick", "--json"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    lines = out.stdout.strip().splitlines()
+    assert len(lines) == 1, out.stdout[-2000:]  # one JSON object; progress went to stderr
+    return json.loads(lines[0])
 
 
-def test_engine_bench_on_the_panel_cell():
-    out = bench("bench/bench_engine.py", str(PANEL), "--rate", "4", "--exhaustive-every", "4")
-    assert re.search(rf"xarm7\s+engine median {NUM}", out), out
+def test_the_json_has_the_documented_shape(quick):
+    assert {"machine", "engine", "loop", "max_rate_hz", "recorder", "scaling", "joints_to_closest"} <= set(quick)
+    assert quick["machine"]["cores"] >= 1 and quick["machine"]["cpu"]
+    assert set(quick["engine"]) == {"two_arm", "panel"}
+    assert set(quick["engine"]["two_arm"]) == {"ur5", "ur10"} and set(quick["engine"]["panel"]) == {"xarm7"}
+    for robots in quick["engine"].values():
+        for e in robots.values():
+            for k in ("median_ms", "p99_ms", "budget_ms", "inexact_share", "exhaustive_median_ms", "speedup"):
+                assert isinstance(e[k], NUM) and e[k] >= 0, (k, e)
+            assert 0.0 <= e["inexact_share"] <= 1.0
+            assert set(e["by_rate"]) == {"100", "250"}
+            assert e["by_rate"]["100"]["budget_ms"] == pytest.approx(4.0) and e["by_rate"]["250"]["budget_ms"] == pytest.approx(1.6)
+    assert set(quick["loop"]) == {"100", "250", "500"}
+    for x in quick["loop"].values():
+        assert "error" not in x, x
+        for k in ("p50_ms", "p99_ms", "max_ms"):
+            assert isinstance(x[k], NUM) and x[k] > 0, (k, x)
+        assert isinstance(x["held_for_load"], int) and x["held_for_load"] >= 0 and x["cycles"] > 0
+    assert quick["max_rate_hz"] is None or quick["max_rate_hz"] in (100.0, 250.0, 500.0)
+    rec = quick["recorder"]
+    assert rec["msgs_per_s"] > 0 and rec["published"] > 0
+    assert [s["robots"] for s in quick["scaling"]] == [2, 4, 6, 8]
+    for s in quick["scaling"]:
+        assert isinstance(s["cpu_per_robot"], NUM) and s["cpu_per_robot"] > 0
+        assert s["p99_ms"] is None or s["p99_ms"] > 0
 
 
-def test_distance_latency_bench_answers_every_robot():
-    out = bench("bench/bench_distance_latency.py", "--seconds", "3", "--rate", "50", "--pin", "--cpu-latency-us", "0", "--breakdown")
-    rows = {m.group(1): int(m.group(2)) for m in re.finditer(r"^\s+(ur5|ur10)\s+median .* \((\d+) of \d+ cycles answered", out, re.M)}
-    assert set(rows) == {"ur5", "ur10"} and min(rows.values()) > 0, out
-    assert re.search(rf"both\s+median {NUM}\s+p99 {NUM}", out), out
-    assert "pinned to CPUs" in out and "CPU wake-up latency <= 0 us" in out, out
-    # --breakdown: per robot, median / p99 of each hop
-    hop = r"[0-9]+\.[0-9]+ / [0-9]+\.[0-9]+ ms"
-    assert len(re.findall(rf"^\s+(?:ur5|ur10)\s+{hop} \| {hop} \| {hop}$", out, re.M)) == 2, out
+def test_every_engine_answer_equals_the_exhaustive_loop_or_is_a_bound_below_it(quick):
+    for robots in quick["engine"].values():
+        for rid, e in robots.items():
+            assert e["equal"] is True, (rid, e)
+            assert all(x["equal"] for x in e["by_rate"].values())
+            assert all(x["worst_exact_diff_m"] <= 1e-9 for x in e["by_rate"].values())
 
 
-def test_distance_latency_bench_plain():
-    out = bench("bench/bench_distance_latency.py", "--seconds", "2", "--rate", "50")
-    assert re.search(rf"both\s+median {NUM}\s+p99 {NUM}", out) and "where the time goes" not in out, out
+def test_the_recorder_loses_nothing(quick):
+    assert quick["recorder"]["lost"] == 0 and quick["recorder"]["recorded"] == quick["recorder"]["published"]
 
 
-def test_gateway_rtt_bench():
-    out = bench("bench/bench_gateway_rtt.py", "--seconds", "2")
-    assert re.search(rf"OVR -> ACK round trip:\s+p50 {NUM}", out), out
-    assert int(re.search(r"\((\d+) commands\)", out).group(1)) > 0
-
-
-def test_recorder_bench_loses_nothing():
-    out = bench("bench/bench_recorder.py", "--topics", "2", "--rate", "100", "--seconds", "1")
-    m = re.search(r"published (\d+), recorded (\d+), lost (\d+)", out)
-    assert m and int(m.group(1)) > 0 and m.group(1) == m.group(2) and m.group(3) == "0", out
+def test_bad_arguments_are_errors():
+    out = subprocess.run([sys.executable, "-m", "services.cli", "bench", "--only", "engine,nothing"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 2 and "unknown parts nothing" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "services.cli", "bench", "--trace", "/no/such.mcap"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 2 and "no such file" in out.stderr

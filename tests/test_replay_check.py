@@ -129,8 +129,9 @@ def test_check_of_a_file_that_is_not_a_trace(tmp_path):
 
 
 def test_trace_latency_bench_reads_every_hop_of_a_real_run(trace):
-    """`python bench/trace_latency.py TRACE` (the README's per-hop numbers) on the recorded run."""
-    out = subprocess.run([sys.executable, "bench/trace_latency.py", str(trace)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    """`cellguard bench --trace TRACE` (per-hop latency of a recorded run) on the recorded run."""
+    out = subprocess.run([sys.executable, "-m", "services.cli", "bench", "--trace", str(trace)], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.splitlines()
     for robot in ("ur5", "ur10"):

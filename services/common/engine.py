@@ -151,7 +151,7 @@ class Body:
     __slots__ = (
         "name", "robot", "link", "mesh", "bvh", "obj", "hull_v", "hull_obj", "convex", "center", "radius",
         "_R", "_t", "ver", "src", "_tf_ver", "_vw_ver", "_pt", "children", "sph_c", "sph_r", "_vw", "slot",
-        "solid", "anchor", "hull_n", "hull_d",
+        "solid", "anchor", "hull_n", "hull_d", "hull_geom",
     )  # fmt: skip
 
     def __init__(self, name: str, robot: str | None, link: str, mesh: trimesh.Trimesh, src: Body | None = None):
@@ -178,7 +178,8 @@ class Body:
         self.hull_n = np.ascontiguousarray(hull.face_normals, dtype=np.float64)
         self.hull_d = np.einsum("ij,ij->i", self.hull_n, hull.triangles[:, 0, :])
         faces = np.hstack([np.full((len(hull.faces), 1), 3), hull.faces]).ravel()
-        self.hull_obj = fcl.CollisionObject(fcl.Convex(self.hull_v, len(hull.faces), faces), fcl.Transform())
+        self.hull_geom = fcl.Convex(self.hull_v, len(hull.faces), faces)
+        self.hull_obj = fcl.CollisionObject(self.hull_geom, fcl.Transform())
         lo, hi = v.min(axis=0), v.max(axis=0)
         self.center = (lo + hi) / 2
         self.radius = float(np.max(np.linalg.norm(v - self.center, axis=1))) * (1 + 1e-12) + 1e-12
@@ -191,6 +192,29 @@ class Body:
         self._vw = None
         self._pt = fcl.CollisionObject(fcl.Sphere(0.0), fcl.Transform())
         self.slot = -1  # this body's row in the scene's arrays of every body and part
+
+    # what a clone shares with the body it is cloned from: geometry computed once, never changed after
+    _SHARED = ("mesh", "bvh", "hull_v", "convex", "center", "radius", "sph_c", "sph_r", "solid", "anchor", "hull_n", "hull_d",
+               "hull_geom")
+
+    def clone(self, name: str, robot: str | None, link: str, src: Body | None = None) -> Body:
+        """The same mesh, tree of parts, hulls and spheres for another body (another robot of the same model): the
+        geometry is shared (python-fcl collision objects may share one), the pose and every per-query state its own."""
+        b = Body.__new__(Body)
+        for f in Body._SHARED:
+            setattr(b, f, getattr(self, f))
+        b.name, b.robot, b.link = name, robot, link
+        b.obj = fcl.CollisionObject(self.bvh, fcl.Transform())
+        b.hull_obj = fcl.CollisionObject(self.hull_geom, fcl.Transform())
+        b._R, b._t = _EYE3.copy(), np.zeros(3)
+        b.ver = 0
+        b.src = src if src is not None else b
+        b._tf_ver = b._vw_ver = -1
+        b._vw = None
+        b._pt = fcl.CollisionObject(fcl.Sphere(0.0), fcl.Transform())
+        b.slot = -1
+        b.children = None if self.children is None else [c.clone(name, robot, link, b.src) for c in self.children]
+        return b
 
     @property
     def R(self) -> np.ndarray:
@@ -499,9 +523,15 @@ class Scene:
             self.set_robot(r.id, r.program.waypoints[0].q)
 
     def _add(self, name: str, robot: str | None, link: str, mesh: trimesh.Trimesh) -> None:
-        whole = Body(name, robot, link, mesh)
-        whole.build_tree()
-        self.whole[name] = whole
+        # Building a body's parts, hulls and spheres takes most of a scene's start-up; a mesh seen before in this
+        # process (another robot of the same model, another scene of the same cell) is cloned from the first.
+        key = _mesh_key(mesh)
+        template = _TEMPLATES.get(key)
+        if template is None:
+            template = Body(name, robot, link, mesh)
+            template.build_tree()
+            _TEMPLATES[key] = template
+        self.whole[name] = template.clone(name, robot, link)
 
     def _number(self, b: Body) -> None:
         b.slot = len(self._all)
@@ -593,22 +623,15 @@ class Scene:
         stats = {"pairs": len(own) * len(others), "hull": 0, "certified": 0, "split": 0, "exact": 0, "cached": 0, "touching": 0,
                  "inside": 0, "inexact": 0}
         # The self search first, on a share of the budget: a world search that takes the whole budget must not
-        # leave the own pairs with no time at all, cycle after cycle (their bounds would never tighten).
+        # leave the own pairs with no time at all, cycle after cycle (their bounds would never tighten). Cut
+        # there, it goes on after the world search with what is left (from what it proved: little is redone).
         mask = self._self_mask(rid, own)
         self_pair = None
         if mask is not None:
-            mine = self.own(rid)
-            sb = budget.share(SELF_SHARE) if budget is not None else None
-            sp = self._search(ckey + ("self",), own, mine, mask, stats, per_link=False, limit=self.self_horizon, budget=sb)
-            k = min((i for i, x in enumerate(sp) if x is not None), key=lambda i: (sp[i].distance, not sp[i].exact), default=None)
-            if k is not None:
-                s = sp[k]
-                if not s.exact:
-                    # every own pair's true minimum is at most the smallest upper bound found for any of them
-                    up = min(x.distance + x.gap for x in sp if x is not None)
-                    s = PairResult(s.distance, s.other, s.point, s.other_point, False, max(up - s.distance, 0.0))
-                self_pair = (own[k].link, s)
+            self_pair = self._self_search(ckey, rid, own, mask, stats, budget.share(SELF_SHARE) if budget is not None else None)
         found = self._search(ckey, own, others, None, stats, per_link=True, budget=budget)
+        if self_pair is not None and not self_pair[1].exact and not budget.out():
+            self_pair = self._self_search(ckey, rid, own, mask, stats, budget)
         per_link = {a.link: r for a, r in zip(own, found)}
         # an exact link wins a tie: its value is the minimum then, whatever the bounds beside it
         best = min(per_link, key=lambda ln: (per_link[ln].distance, not per_link[ln].exact))
@@ -618,6 +641,19 @@ class Scene:
         if self_pair is not None and not self_pair[1].exact:
             res.exact = False
         return res
+
+    def _self_search(self, ckey, rid: str, own: list[Body], mask, stats: dict, budget: Budget | None):
+        """The closest pair of the robot's own links within the self horizon: (link, PairResult) or None."""
+        sp = self._search(ckey + ("self",), own, self.own(rid), mask, stats, per_link=False, limit=self.self_horizon, budget=budget)
+        k = min((i for i, x in enumerate(sp) if x is not None), key=lambda i: (sp[i].distance, not sp[i].exact), default=None)
+        if k is None:
+            return None
+        s = sp[k]
+        if not s.exact:
+            # every own pair's true minimum is at most the smallest upper bound found for any of them
+            up = min(x.distance + x.gap for x in sp if x is not None)
+            s = PairResult(s.distance, s.other, s.point, s.other_point, False, max(up - s.distance, 0.0))
+        return own[k].link, s
 
     def _self_mask(self, rid: str, own: list[Body]) -> np.ndarray | None:
         """own x (all of the robot's bodies): True where the pair is checked for self-collision, each pair once
@@ -1034,6 +1070,20 @@ def _carry_over(memory: tuple, learned: tuple, move: list) -> None:
     for old, new in ((memory[1], learned[1]), (memory[2], learned[2])):
         for key, v in old.items():
             new.setdefault(key, v)
+
+
+_TEMPLATES: dict[bytes, Body] = {}  # mesh content -> the first body built from it (see Scene._add)
+
+
+def _mesh_key(mesh: trimesh.Trimesh) -> bytes:
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=20)
+    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    for a in (np.array(v.shape), v, np.array(f.shape), f):
+        h.update(a.tobytes())
+    return h.digest()
 
 
 def _never() -> bool:
