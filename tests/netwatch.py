@@ -54,7 +54,7 @@ def main() -> int:
     c = args.cell
     subs = [
         z.declare_subscriber(keys.all_joints(c), on(JointState, ("robot", "cycle"))),
-        z.declare_subscriber(keys.all_closest(c), on(Closest, ("robot", "cycle", "complete", "missing", "distance"))),
+        z.declare_subscriber(keys.all_closest(c), on(Closest, ("robot", "cycle", "complete", "missing", "distance", "link_speed"))),
         z.declare_subscriber(keys.all_overrides(c), on(Override, ("robot", "cycle", "value", "hold", "reason", "d_max", "policy"))),
         z.declare_subscriber(keys.all_commands(c), on(ControllerCommand, ("robot", "cycle", "override_cycle", "value", "hold", "reason",
                                                                           "latency_ns"))),

@@ -512,6 +512,33 @@ class _Robot:
         bodies = list(self.elements)
         return [(a, b) for i, a in enumerate(bodies) for b in bodies[i + 1:] if frozenset((a, b)) not in self.excluded]
 
+    def reach(self) -> dict[str, np.ndarray]:
+        """Per body (link with geometry, tool): per joint of q, a bound on how far any point of the body moves per unit
+        of that joint's motion, whatever the others: the lengths of the joint origins from the joint down to the
+        body's frame plus the body's radius (1 for a prismatic joint). Then a joint-space step dq moves no point of
+        the body further than sum |dq_i| reach_i (along the straight joint-space path between the two)."""
+        index = {n: i for i, n in enumerate(self.joint_names)}
+        by_child = {j.child: j for j in self.urdf.robot.joints}
+        out = {}
+        for ln, els in self.elements.items():
+            radius = max(e.radius for e in els)
+            cur = self.tool[0] if ln == TOOL else ln
+            length = float(np.linalg.norm(self.tool[1][:3, 3])) if ln == TOOL else 0.0
+            r = np.zeros(len(self.joint_names))
+            while cur in by_child:
+                j = by_child[cur]
+                if j.type != "fixed":
+                    name, mult = j.name, 1.0
+                    if j.mimic is not None:
+                        name, mult = j.mimic.joint, abs(float(j.mimic.multiplier if j.mimic.multiplier is not None else 1.0))
+                    if name in index:
+                        r[index[name]] += mult * (1.0 if j.type == "prismatic" else length + radius)
+                if j.origin is not None:
+                    length += float(np.linalg.norm(np.asarray(j.origin, dtype=float)[:3, 3]))
+                cur = j.parent
+            out[ln] = r
+        return out
+
     def fk(self, q) -> dict[str, np.ndarray]:
         """body -> 4x4 in the cell frame: cell base @ yourdfpy's root-relative link transform (tool: @ tool pose)."""
         q = [float(x) for x in q]
@@ -691,6 +718,13 @@ class Oracle:
 # ---------------------------------------------------------------- the closed-loop judge
 
 
+def _pair_reach(va: np.ndarray, vb: np.ndarray) -> np.ndarray:
+    """Per joint, how fast the gap between two bodies of one robot can change: a joint above both (reach in both)
+    moves them rigidly together, one above only one of them moves that one by its reach."""
+    both = (va > 0) & (vb > 0)
+    return np.where(both, 0.0, va + vb)
+
+
 def judge_ticks(cell_path, ticks, threshold: float, always_touching: dict | None = None,
                 self_threshold: float | None = None) -> dict:
     """Prove every robot's true distance (self pairs included) >= threshold at every tick.
@@ -699,8 +733,9 @@ def judge_ticks(cell_path, ticks, threshold: float, always_touching: dict | None
     (a gap raises ValueError); every tick gives every robot's joints, an obstacle not given keeps its
     last pose (at first the cell's). Per robot, every pair's distance is computed at a tick (proven
     lower bounds: cylinders as circumscribed prisms) and the following ticks are skipped while each
-    pair's value less how far its two bodies can have moved since (per body |dR|_F r + |dt|, r its
-    radius about its frame origin, from yourdfpy poses at every tick) stays >= threshold.
+    pair's value less how far its two bodies can have moved since stays >= threshold (a robot's body:
+    sum |dq_i| reach_i, see _Robot.reach; an obstacle: |dR|_F r + |dt|, r its radius about its frame
+    origin).
     ``self_threshold`` (default ``threshold``) is the bound for the robot's own pairs;
     ``always_touching``: {robot: pairs} the engine leaves out, each verified 0 whenever the robot is
     computed. Returns {robot: {"min_distance" (the smallest value computed, self pairs included),
@@ -722,28 +757,44 @@ def judge_ticks(cell_path, ticks, threshold: float, always_touching: dict | None
     radius = np.array([o.bodies[n].radius for n in names])
     out = {rid: {"min_distance": math.inf, "min_other_distance": math.inf, "min_self_distance": math.inf,
                  "exact_ticks": 0, "ticks": 0, "proven_above": True} for rid in rids}
-    last: dict[str, tuple] = {}  # robot -> (pair rows, pair cols, pair values, their thresholds, poses then)
+    last: dict[str, tuple] = {}  # robot -> (pair rows, pair cols, pair values, their thresholds, state then)
+    # How far each body can have moved since a past tick, from joint-space steps (no kinematics needed on the
+    # ticks that are skipped): robot bodies by their joints' reach, obstacles by their poses.
+    reach = {rid: r.reach() for rid, r in o.robots.items()}
+    body_reach = [(index[f"{rid}:{ln}"], rid, v) for rid, rr in reach.items() for ln, v in rr.items()]
+    obstacle_rows = [index[f"obstacle:{oid}"] for oid in o.obstacle_ids]
+    T_obst = {oid: o.bodies[f"obstacle:{oid}"].T.copy() for oid in o.obstacle_ids}
     for _, joints, obstacles in ticks:
         missing = [rid for rid in rids if rid not in joints]
         if missing:
             raise KeyError(f"tick without joints of {missing}")
-        o.set_joints({rid: joints[rid] for rid in rids})
         for oid, T in (obstacles or {}).items():
-            o.set_obstacle(oid, T)
-        now = np.array([o.bodies[n].T for n in names])
+            T_obst[oid] = np.asarray(T, dtype=float)
+        q_now = {rid: np.asarray(joints[rid], dtype=float) for rid in rids}
         need = []
         for rid in rids:
             out[rid]["ticks"] += 1
             if rid in last:
-                ia, ib, d, lim, then = last[rid]
-                dR = now[:, :3, :3] - then[:, :3, :3]
-                dt = now[:, :3, 3] - then[:, :3, 3]
-                move = (np.sqrt((dR * dR).sum(axis=(1, 2))) * radius + np.sqrt((dt * dt).sum(axis=1))) * (1 + 1e-9) + 1e-12
-                if bool(np.all(d - move[ia] - move[ib] >= lim)):
+                ia, ib, d, lim, own, W, (q_then, T_then) = last[rid]
+                move = np.zeros(len(names))
+                for row, owner, v in body_reach:
+                    move[row] = float(np.abs(q_now[owner] - q_then[owner]) @ v)
+                for row, oid in zip(obstacle_rows, o.obstacle_ids):
+                    A, B = T_obst[oid], T_then[oid]
+                    dR, dt = A[:3, :3] - B[:3, :3], A[:3, 3] - B[:3, 3]
+                    move[row] = math.sqrt(float((dR * dR).sum())) * radius[row] + math.sqrt(float(dt @ dt))
+                close = move[ia] + move[ib]
+                # two links of one robot: the joints above both move them together, only the others change the gap
+                close[own] = W @ np.abs(q_now[rid] - q_then[rid])
+                if bool(np.all(d - close * (1 + 1e-9) - 1e-12 >= lim)):
                     continue
             need.append(rid)
         if not need:
             continue
+        o.set_joints({rid: joints[rid] for rid in rids})
+        for oid in o.obstacle_ids:
+            o.set_obstacle(oid, T_obst[oid])
+        state = ({rid: q.copy() for rid, q in q_now.items()}, {oid: T.copy() for oid, T in T_obst.items()})
         pairs: dict = {}
         o.all_minima(need, include_self=True, lower=True, pairs_out=pairs)
         for rid in need:
@@ -752,7 +803,10 @@ def judge_ticks(cell_path, ticks, threshold: float, always_touching: dict | None
             d = np.array([v for _, v, _ in mine])
             own = np.array([s for _, _, s in mine], dtype=bool)
             lim = np.where(own, self_threshold, threshold)
-            last[rid] = (np.array([index[k[0]] for k, _, _ in mine]), np.array([index[k[1]] for k, _, _ in mine]), d, lim, now)
+            W = np.array([_pair_reach(reach[rid][o.bodies[k[0]].link], reach[rid][o.bodies[k[1]].link]) for k, _, s_ in mine if s_])
+            W = W.reshape(int(own.sum()), len(o.robots[rid].joint_names))
+            last[rid] = (np.array([index[k[0]] for k, _, _ in mine]), np.array([index[k[1]] for k, _, _ in mine]), d, lim, own, W,
+                         state)
             r = out[rid]
             r["exact_ticks"] += 1
             m_other = float(d[~own].min()) if (~own).any() else math.inf

@@ -602,3 +602,16 @@ def test_the_pair_nearer_its_own_limit_governs(cell):
     dec = Decider(cell, "constant", "linear", start_ns=T0, start_value=1.0)
     out = dec.on_closest(with_self(closest(0.0), 0.05, 0.0), T0 + LAT)[0]
     assert out.hold and out.cause == "ur10:forearm_link"
+
+
+def test_adaptive_zone_grows_with_the_age_of_the_data(cell):
+    """Policy 2: the data's age when decided on adds to the reaction time, so a slow link widens the zone."""
+    dec = Decider(cell, "adaptive", "linear", start_ns=T0, max_age_s=0)
+    msg = closest(0.4, 0.0, link_speed=1.3)  # a zone between d_bar and d_max: neither floor nor cap
+    fresh = dec.d_max_for(msg, msg.stamp_ns + 1 * MS)
+    late = dec.d_max_for(msg, msg.stamp_ns + 11 * MS)
+    p = cell.policy
+    assert fresh == braking_d_max(1.3, 3.0, 30.0, p.reaction_time + 0.001, p.cushion, p.d_bar, p.d_max)
+    assert p.d_bar < fresh < late < p.d_max
+    assert late - fresh == pytest.approx(1.3 * 0.010, abs=1e-12)  # v times the 10 ms more
+    assert dec.on_closest(msg, msg.stamp_ns + 11 * MS)[0].d_max == pytest.approx(late)

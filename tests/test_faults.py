@@ -28,7 +28,7 @@ def hosts():
     h.close()
 
 
-def looping_cell(tmp_path: Path, policy: str | None = None) -> Path:
+def looping_cell(tmp_path: Path, policy: str | None = None, **policy_fields) -> Path:
     """two_arm with both programs looping (the loop runs as long as a test needs) and absolute mesh paths."""
     d = yaml.safe_load(Path(TWO_ARM).read_text())
     for r in d["robots"]:
@@ -36,6 +36,7 @@ def looping_cell(tmp_path: Path, policy: str | None = None) -> Path:
         r["program"]["loop"] = True
     if policy:
         d["policy"]["kind"] = policy
+    d["policy"].update(policy_fields)
     p = tmp_path / "two_arm.yaml"
     p.write_text(yaml.safe_dump(d))
     return p
@@ -288,7 +289,8 @@ while True:
 
 def test_five_ms_between_hosts_the_loop_runs_and_the_latency_shows_it(spawn, hosts, tmp_path):
     """Host b reaches the cell only through a relay that holds every byte 5 ms each way (tc netem is not in this kernel)."""
-    cell = looping_cell(tmp_path, policy="adaptive")
+    # d_bar low, so that the motion-dependent zone is not floored at it and shows what the delay adds
+    cell = looping_cell(tmp_path, policy="adaptive", d_bar=0.03)
     a = hosts.addr["a"]
     relay_at = f"{a}:7500"
     relay = tmp_path / "relay.py"
@@ -321,7 +323,25 @@ def test_five_ms_between_hosts_the_loop_runs_and_the_latency_shows_it(spawn, hos
             # joints out to host b and its report back: two crossings of 5 ms more than the robot decided on host a
             assert med["ur10"] - med["ur5"] >= 8.0, med
             assert all(p.alive() for p in procs.values())
-            print(f"joints -> override at host a, median: ur5 {med['ur5']:.2f} ms (local), ur10 {med['ur10']:.2f} ms (through 5 ms each way)")
+            # the motion-dependent zone grows with it: the data's age (>= two 5 ms crossings) adds to the reaction time
+            from services.common.cell import load_cell
+            from services.decider.core import braking_d_max
+
+            c = load_cell(cell)
+            p_, r10 = c.policy, c.robot("ur10")
+            speed = {e["cycle"]: e["link_speed"] for e in closest["ur10"] if e["complete"]}
+            grown = []
+            for e in ev.of("Override", since=t0, robot="ur10"):
+                v = speed.get(e["cycle"])
+                if v is None or e["hold"] or e["reason"] == "deadline":
+                    continue
+                base = braking_d_max(v, r10.brake_decel, r10.brake_jerk, p_.reaction_time, p_.cushion, p_.d_bar, p_.d_max)
+                if p_.d_bar < base and e["d_max"] < p_.d_max:
+                    grown.append((e["d_max"] - base) / v)
+            assert len(grown) > 20, len(grown)
+            assert statistics.median(grown) >= 0.008, statistics.median(grown)  # seconds of extra reaction in the zone
+            print(f"joints -> override at host a, median: ur5 {med['ur5']:.2f} ms (local), ur10 {med['ur10']:.2f} ms (through 5 ms each way);"
+                  f" zone grown by {1e3 * statistics.median(grown):.1f} ms of travel")
         finally:
             ev.close()
             stop_all(procs)

@@ -268,7 +268,7 @@ class Decider:
         # pair nearer its own d_min (relative to its zone) is the one acted on and reported.
         d = msg.distance
         d_min = self.spec.d_min
-        d_max = self.d_max_for(msg)
+        d_max = self.d_max_for(msg, now_ns)
         approaching = is_approaching(msg, self.approach, self.deadband)
         cause = msg.other
         sp = msg.self_pair
@@ -406,8 +406,12 @@ class Decider:
         stop = braking_d_max(closing, r.brake_decel, r.brake_jerk, s.reaction_time + s.self_slow_time, 0.0, 0.0, math.inf)
         return min(max(s.self_d_max, s.self_d_min + stop), self_horizon(s))
 
-    def d_max_for(self, msg: Closest) -> float:
-        """The warning zone's upper bound for this Closest under the decider's policy."""
+    def d_max_for(self, msg: Closest, now_ns: int | None = None) -> float:
+        """The warning zone's upper bound for this Closest under the decider's policy.
+
+        ``now_ns``: when it is decided on; the data's age then (now - its joint stamp, on a clock shared with
+        the controller's) adds to the reaction time of policy 2, so a slower network widens the zone.
+        """
         s = self.spec
         if self.policy == "constant":
             return s.d_max
@@ -417,7 +421,8 @@ class Decider:
         vx, vy, vz = msg.point_velocity
         v = max(msg.link_speed, math.sqrt(vx * vx + vy * vy + vz * vz))
         if self.policy == "adaptive":
-            return braking_d_max(v, r.brake_decel, r.brake_jerk, s.reaction_time, s.cushion, s.d_bar, s.d_max)
+            age = max(now_ns - msg.stamp_ns, 0) / _NS if now_ns is not None else 0.0
+            return braking_d_max(v, r.brake_decel, r.brake_jerk, s.reaction_time + age, s.cushion, s.d_bar, s.d_max)
         a = abs(msg.link_accel) if abs(msg.link_accel) >= _MIN_MEASURED else r.brake_decel
         j = abs(msg.link_jerk) if abs(msg.link_jerk) >= _MIN_MEASURED else r.brake_jerk
         return paper_d_max(v, a, j, s.d_bar, s.d_max)
