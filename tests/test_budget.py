@@ -300,3 +300,36 @@ def test_the_panel_cell_cut_is_a_bound_too():
         res = scene.query(r.id, budget=steps(3 + k))
         ref = scene.exhaustive(r.id)
         assert_bound(res, ref, scene.query(r.id))
+
+
+# ----------------------------------------------------------------------------- a real run on a tight budget
+
+
+def test_a_run_on_a_tight_budget_replays_bit_for_bit_with_its_bounds_taken_as_given(tmp_path):
+    """Every service as a process, the workers' budget far below what any query takes (the reports end on a
+    bound): the trace re-decides bit for bit, each recorded bound no larger than the exact value recomputed."""
+    import subprocess
+    import sys
+
+    import yaml
+
+    from conftest import free_port
+
+    for item in (ROOT / "cells").iterdir():
+        (tmp_path / item.name).symlink_to(item)
+    doc = yaml.safe_load((ROOT / "cells" / "two_arm.yaml").read_text())
+    doc["policy"]["budget_ms"] = 0.01  # 10 us: less than any query takes (FK alone takes more), on any machine
+    cell = tmp_path / "tight.yaml"
+    cell.write_text(yaml.safe_dump(doc, sort_keys=False))
+    trace = tmp_path / "tight.mcap"
+    run = subprocess.run([sys.executable, "-m", "services.cli", "run", str(cell), "--duration", "4", "--record", str(trace), "--json",
+                          "--listen", f"tcp/127.0.0.1:{free_port()}"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    from services.replay.check import _load
+
+    reports = [m for _, k, _, m in _load(str(trace)) if k.kind == "distance"]
+    assert len(reports) > 100 and sum(not r.exact for r in reports) > 20
+    out = subprocess.run([sys.executable, "-m", "services.cli", "replay", str(trace), "--check"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "recomputed and equal" in out.stdout and "ended on a bound" in out.stdout, out.stdout

@@ -26,11 +26,14 @@ the whole meshes.
 Anytime: a query may carry a Budget (a clock passed in and a deadline). The search is best-first
 over bounds, so at every step the smallest bound still open is a proven lower bound of each link's
 minimum; when the budget runs out between two steps, the query stops and reports that bound
-(PairResult/QueryResult ``exact`` False, ``gap`` to the best exact candidate or to a vertex-to-vertex
-upper bound), never more than the true distance. Containment tests count against the budget (an
-untested containment can only be bound by 0); the self search runs first, on at most SELF_SHARE of it,
-so a world search that takes all the time still leaves the own pairs some. What the query proved is kept for
-the next one as usual, exact values included as bounds, so a cut query costs the next one nothing.
+(PairResult/QueryResult ``exact`` False, ``gap`` to the best exact candidate, the link's last upper
+bound plus the motion since, or a vertex-to-vertex upper bound), never more than the true distance.
+Containment tests count against the budget (an untested containment can only be bound by 0); the
+self search runs first, on at most SELF_SHARE of it, so a world search that takes all the time still
+leaves the own pairs some. What a query proved is kept for the next one as usual, exact values
+included as bounds, and every whole pair of a link keeps at least the link's minimum (or its bound)
+as its own, so a cut query costs the next one nothing and a link the budget does not reach reports
+its last minimum less the motion since.
 
 Poses come from RobotModel.poses, the one definition of every body's frame (meshes in their
 body frames, the tool at flange @ tool.pose); unchanged joint values (bit-identical) keep their poses.
@@ -689,12 +692,12 @@ class Scene:
                 np.maximum(init, self._bounds0(own, others), out=init)
             memory = mem[4]
         else:
-            move, memory = None, ({}, {}, {}, {})
+            move, memory = None, ({}, {}, {}, {}, {})
             init = self._bounds0(own, others)
         if mask is not None:
             init[~mask] = math.inf  # pairs that are not checked never come up
         rows = init.tolist()
-        learned: tuple = ({}, {}, {}, {})
+        learned: tuple = ({}, {}, {}, {}, {})
         inside = self._containment(own, others, mask, memory[3], learned[3], move, stats, budget)
         out: list = [None] * len(own)
         best = limit
@@ -851,6 +854,48 @@ class Scene:
 
     def _link_min(self, link: Body, others: list[Body], row: list, stats: dict, memory: tuple, move, learned: tuple,
                   limit: float = math.inf, budget: Budget | None = None) -> PairResult | None:
+        """``link``'s closest pair among ``others`` (see _link_search), or with the budget already spent its smallest
+        whole-pair bound; then every whole pair's bound in ``row`` rises to what was found (each pair of the link is at
+        least its minimum, or its proven bound, or with nothing found the limit), so the next query starts from this
+        one's answer less the motion since."""
+        r = _SEARCH
+        if budget is not None and budget.spent:  # known spent (no look at the clock: the search looks first thing)
+            r = self._link_bound(link, others, row, stats, memory, move, learned, limit)
+        if r is _SEARCH:
+            r = self._link_search(link, others, row, stats, memory, move, learned, limit, budget)
+        floor = r.distance if r is not None else limit
+        if 0.0 < floor < math.inf:
+            floor -= 1e-12 * (1.0 + floor)
+            for j, x in enumerate(row):
+                if x < floor:
+                    row[j] = floor
+        return r
+
+    def _link_bound(self, link: Body, others: list[Body], row: list, stats: dict, memory: tuple, move, learned: tuple,
+                    limit: float):
+        """No time left: the link's smallest whole-pair bound (carried from the last query, less the motion since),
+        inexact, its points the two bodies' frame origins; _SEARCH when that pair has a planned split (the search
+        takes those for free, to the parts' tighter bounds)."""
+        j = min(range(len(row)), key=row.__getitem__)
+        bound = row[j]
+        if bound >= limit:
+            return None
+        o = others[j]
+        plan = memory[1].get((link.slot, o.slot))
+        if plan is not None and plan[2] < PLAN_AGE:
+            return _SEARCH
+        stats["inexact"] += 1
+        prev = memory[4].get(link.slot)
+        if prev is not None and move is not None:
+            up, uo = prev[0] + move[link.slot] + move[prev[1]], prev[1]
+        else:
+            up, uo = _upper(link, o), o.slot
+        learned[4][link.slot] = (up, uo)
+        bound = max(bound, 0.0)
+        return PairResult(bound, o.name, tuple(link._t.tolist()), tuple(o._t.tolist()), False, max(up - bound, 0.0))
+
+    def _link_search(self, link: Body, others: list[Body], row: list, stats: dict, memory: tuple, move, learned: tuple,
+                     limit: float = math.inf, budget: Budget | None = None) -> PairResult | None:
         # Best-first over bounds that only grow: 0 sphere, 1 hull support gap, then either a
         # certified hull value, a split into parts, or (leaves) the exact BVH distance. A pair
         # is refined only while its bound is the smallest left, so the work stops once the
@@ -866,6 +911,7 @@ class Scene:
         # is then the link's proven lower bound (every open pair's is at least it), reported inexact.
         carried, plans, touched_before = memory[:3]
         bounds, splits, touched = learned[:3]
+        uppers = learned[4]  # link slot -> (upper bound of its minimum, the other body's slot): for the gap of a bound
         push, pop = heapq.heappush, heapq.heappop
         best = limit
         found = None
@@ -877,6 +923,7 @@ class Scene:
             if pt is not None:
                 stats["touching"] += 1
                 touched[link.slot] = hint
+                uppers[link.slot] = (0.0, hint[1].src.slot)
                 pt = tuple(map(float, pt))
                 return PairResult(0.0, hint[1].name, pt, pt)
 
@@ -918,7 +965,15 @@ class Scene:
                 bound, level, _, a, b, hull = heap[0] if heap else (math.inf, 0, 0, None, None, None)
                 if bound < best:
                     stats["inexact"] += 1
-                    up = found[0] if found is not None else _upper(link, b)
+                    if found is not None:
+                        up, uo = found[0], found[2].src.slot
+                    else:
+                        # the last query's upper bound plus how far both bodies can have moved, or one vertex each
+                        up, uo = _upper(link, b), b.src.slot
+                        prev = memory[4].get(link.slot)
+                        if prev is not None and move is not None and prev[0] + move[link.slot] + move[prev[1]] < up:
+                            up, uo = prev[0] + move[link.slot] + move[prev[1]], prev[1]
+                    uppers[link.slot] = (up, uo)
                     return _unsettled(bound, a, b, up, hull)
                 break
             bound, level, _, a, b, hull = pop(heap)
@@ -995,6 +1050,7 @@ class Scene:
         d, a, b, p, q = found
         if d == 0.0:
             touched[link.slot] = (a, b)  # the next query asks these two parts first
+        uppers[link.slot] = (d, b.src.slot)
         return PairResult(d, b.name, tuple(map(float, p)), tuple(map(float, q)))
 
     def _exact_cached(self, a: Body, b: Body, stats: dict):
@@ -1070,8 +1126,12 @@ def _carry_over(memory: tuple, learned: tuple, move: list) -> None:
     for old, new in ((memory[1], learned[1]), (memory[2], learned[2])):
         for key, v in old.items():
             new.setdefault(key, v)
+    for key, (u, o) in memory[4].items():  # upper bounds grow by the motion
+        if key not in learned[4]:
+            learned[4][key] = (u + move[key] + move[o], o)
 
 
+_SEARCH = object()  # _link_bound: "search instead"
 _TEMPLATES: dict[bytes, Body] = {}  # mesh content -> the first body built from it (see Scene._add)
 
 
