@@ -85,8 +85,8 @@ def test_summary_shape_and_duration():
     assert set(s["latency_ms"]) == {"p50", "p99"}
     assert set(s["truth"]) == {"ticks", "gaps", "computed"} and s["truth"]["gaps"] == 0 and s["truth"]["ticks"] > 500
     for r in s["robots"].values():
-        assert set(r) == {"min_true_distance", "min_self_distance", "min_override", "holds", "finished", "program_time_s",
-                          "nominal_time_s", "held_s", "slowed_s", "holds_why", "waiting"}
+        assert set(r) == {"min_true_distance", "min_self_distance", "min_override", "holds", "nuisance_holds", "finished",
+                          "program_time_s", "nominal_time_s", "held_s", "slowed_s", "holds_why", "waiting"}
         assert r["finished"] is False and r["program_time_s"] is None  # stopped after 2 s, programs take longer
     assert "cycle" in err  # live progress went to stderr with --json
 

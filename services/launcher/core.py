@@ -58,6 +58,10 @@ class RobotStatus:
     cause: str = ""
     cost: SafetyCost = field(default_factory=SafetyCost)
     holds_why: dict = field(default_factory=dict)  # explanation -> Overrides that held for it
+    # holds for late or missing data (incomplete, stale, deadline) that began while the last distance decided on
+    # was beyond d_max: nothing was near, the robot stopped for the data alone
+    nuisance_holds: int = 0
+    clear: bool = False  # the last distance decided on (a decision on data) was beyond its d_max
 
 @dataclass
 class RunLog:
@@ -101,6 +105,10 @@ class RunLog:
             self.latencies_ns.append(arrival_ns - got)
         if m.hold and not r.hold:
             r.holds += 1
+            if m.reason in ("incomplete", "stale", "deadline") and r.clear:
+                r.nuisance_holds += 1
+        if m.reason not in ("incomplete", "stale", "deadline", "command"):
+            r.clear = m.distance > m.d_max
         if m.hold and r.cost.run_ns is not None and r.cost.done_ns is None:
             why = explain(m.reason, m.cause, m.hold)
             r.holds_why[why] = r.holds_why.get(why, 0) + 1
@@ -150,6 +158,7 @@ class RunLog:
                 "min_self_distance": _finite((self_min or {}).get(rid)),
                 "min_override": r.min_override if avoidance else 1.0,
                 "holds": r.holds,
+                "nuisance_holds": r.nuisance_holds,
                 "finished": r.cost.done_ns is not None,
                 "program_time_s": r.cost.program_s,
                 "nominal_time_s": trajectory(self.cell.robot(rid)).duration,

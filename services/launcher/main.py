@@ -279,4 +279,5 @@ def _print_summary(s: dict, out) -> None:
         t += f", held {r['held_s']:.2f} s, slowed {r['slowed_s']:.2f} s"
         if r["holds_why"]:
             t += ", held for: " + ", ".join(r["holds_why"])
-        print(f"  {rid}: true min distance {d}, min override {100 * r['min_override']:.1f} %, holds {r['holds']}, {t}", file=out)
+        holds = f"holds {r['holds']}" + (f" ({r['nuisance_holds']} for late data with nothing near)" if r.get("nuisance_holds") else "")
+        print(f"  {rid}: true min distance {d}, min override {100 * r['min_override']:.1f} %, {holds}, {t}", file=out)

@@ -359,7 +359,8 @@ def loop_run(cell_path: str, rate: float, seconds: float, tuned: bool = False) -
         return {"rate_hz": rate, "error": (out.stderr.strip().splitlines() or ["?"])[-1]}
     summary = json.loads(out.stdout.strip().splitlines()[-1])
     res = trace_figures(str(trace))
-    res.update({"rate_hz": rate, "seconds": seconds, "tuned": tuned, "summary_latency_ms": summary.get("latency_ms")})
+    res.update({"rate_hz": rate, "seconds": seconds, "tuned": tuned, "summary_latency_ms": summary.get("latency_ms"),
+                "nuisance_holds": sum(r.get("nuisance_holds", 0) for r in summary.get("robots", {}).values())})
     gw = (logs / "gateway.log")
     if gw.exists():
         import re
@@ -620,15 +621,16 @@ def table(r: dict) -> str:
                      f"({j['answered']} of {j['cycles']} cycles answered)")
     if "loop" in r:
         lines.append("loop, cellguard run two_arm (programs looping, recorder on): joints received -> override sent at the gateway")
-        lines.append(f"  {'Hz':>5s} {'p50':>7s} {'p99':>7s} {'max':>8s} {'held for load':>14s} {'inexact':>8s} {'cycles':>7s}")
+        lines.append(f"  {'Hz':>5s} {'p50':>7s} {'p99':>7s} {'max':>8s} {'held for load':>14s} {'nuisance':>9s} {'inexact':>8s} {'cycles':>7s}")
         for hz, x in sorted(r["loop"].items(), key=lambda kv: float(kv[0])):
             if "error" in x:
                 lines.append(f"  {hz:>5s} failed: {x['error']}")
                 continue
             share = "-" if x["inexact_share"] is None else f"{100 * x['inexact_share']:.1f}%"
             lines.append(f"  {hz:>5s} {_ms(x['p50_ms']):>7s} {_ms(x['p99_ms']):>7s} {_ms(x['max_ms']):>8s} {x['held_for_load']:>14d} "
-                         f"{share:>8s} {x['cycles']:>7d}")
-        lines.append(f"  highest rate run with no cycle held for load: {r.get('max_rate_hz') or 'none'} Hz")
+                         f"{x.get('nuisance_holds', 0):>9d} {share:>8s} {x['cycles']:>7d}")
+        lines.append(f"  highest rate run with no cycle held for load: {r.get('max_rate_hz') or 'none'} Hz "
+                     "(nuisance: holds for late data that began with nothing within d_max)")
     if "recorder" in r:
         x = r["recorder"]
         lines.append(f"recorder: {x['topics']} topics x {x['rate_hz']:g} Hz: {x['msgs_per_s']:,.0f} msg/s recorded, {x['lost']} lost "
