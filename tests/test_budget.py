@@ -218,8 +218,8 @@ def _js(cell, robot, cycle, q, qd):
 
 
 def _reports(cell, q, clock_steps: int | None):
-    """The worker's report of each robot at joints ``q`` (ur5 moving toward the ur10), its budget cut after
-    ``clock_steps`` looks at its clock (None: no budget)."""
+    """The worker's report of each robot at joints ``q`` (ur5 moving toward the ur10), on a budget of ``clock_steps`` ns
+    of a clock one ns per look (less than the worker's reserves: spent from the start; None: no budget)."""
     out = {}
     for r in cell.robots:
         w = Worker(cell, r.id, scene=Scene(cell))

@@ -60,6 +60,11 @@ _EYE3 = np.eye(3)
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 
 
+# A worker's budget (Budget.for_cycle) ends its search this long before the deadline, for reporting the links not
+# settled (about 75 us here), and starts no BVH distance (100-250 us for the small parts near contact) with less
+# than BVH_RESERVE_NS left: the query then ends within its budget but for the rare longer step.
+REPORT_RESERVE_NS = 80_000
+BVH_RESERVE_NS = 150_000
 SELF_SHARE = 0.25  # the self search runs first, on at most this share of a query's budget; the world search gets the rest
 MOTION_REFRESH = 0.02  # m: a body moved further than this since the last query also gets fresh sphere bounds
 PLAN_AGE = 8  # a pair is split from memory this many queries in a row before its hulls are asked again
@@ -307,27 +312,45 @@ class Budget:
     what it answers then depends only on how many steps fitted.
     """
 
-    __slots__ = ("clock", "deadline_ns", "spent")
+    __slots__ = ("clock", "deadline_ns", "spent", "stop_ns", "bvh_ns")
 
-    def __init__(self, clock, deadline_ns: int):
+    def __init__(self, clock, deadline_ns: int, reserve_ns: int = 0, bvh_ns: int = 0):
+        """``reserve_ns``: the search stops this long before the deadline, for the report of what is not settled;
+        ``bvh_ns``: a BVH distance (the one step that can take long) is not started with less than this left."""
         self.clock, self.deadline_ns, self.spent = clock, deadline_ns, False
+        self.stop_ns, self.bvh_ns = deadline_ns - reserve_ns, bvh_ns
 
     @classmethod
-    def of(cls, clock, budget_ns: int, start_ns: int | None = None) -> "Budget":
+    def of(cls, clock, budget_ns: int, start_ns: int | None = None, reserve_ns: int = 0, bvh_ns: int = 0) -> "Budget":
         """``budget_ns`` from ``start_ns`` (default: now by ``clock``)."""
-        return cls(clock, (clock() if start_ns is None else start_ns) + int(budget_ns))
+        return cls(clock, (clock() if start_ns is None else start_ns) + int(budget_ns), reserve_ns, bvh_ns)
+
+    @classmethod
+    def for_cycle(cls, clock, budget_ns: int, start_ns: int | None = None) -> "Budget":
+        """A worker's budget on a nanosecond clock: ``budget_ns`` from ``start_ns``, ending the search early enough
+        (REPORT_RESERVE_NS, BVH_RESERVE_NS) for the query to end within it."""
+        return cls.of(clock, budget_ns, start_ns, REPORT_RESERVE_NS, BVH_RESERVE_NS)
 
     def out(self) -> bool:
-        if not self.spent and self.clock() >= self.deadline_ns:
+        if not self.spent and self.clock() >= self.stop_ns:
             self.spent = True
         return self.spent
+
+    def room(self, ns: int) -> bool:
+        """At least ``ns`` left before the search must stop; spent (from now on) when not."""
+        if self.spent:
+            return False
+        if self.clock() + ns >= self.stop_ns:
+            self.spent = True
+            return False
+        return True
 
     def share(self, fraction: float) -> "Budget":
         """A budget on the same clock for at most ``fraction`` of what is left of this one from now."""
         if self.out():
             return self
         now = self.clock()
-        return Budget(self.clock, min(self.deadline_ns, now + int(fraction * (self.deadline_ns - now))))
+        return Budget(self.clock, min(self.stop_ns, now + int(fraction * (self.stop_ns - now))), 0, self.bvh_ns)
 
 
 @dataclass
@@ -996,7 +1019,14 @@ class Scene:
                     tick += 1
                 continue
             if level == 2:
-                d, p, q = self._exact_cached(a, b, stats)
+                got = self._cached_exact(a, b, stats)
+                if got is None:
+                    if budget is not None and budget.bvh_ns and not budget.room(budget.bvh_ns):
+                        push(heap, (bound, level, tick, a, b, hull))  # no time for it: the bound stays open
+                        tick += 1
+                        continue
+                    got = self._exact_cached(a, b, stats)
+                d, p, q = got
                 # the exact value is the pair's best lower bound (less rounding): carried into the next query,
                 # less the motion since, it keeps a near pair's bound tight when a budget stops the search early
                 lo = d - 1e-12 * (1.0 + d)
@@ -1052,6 +1082,19 @@ class Scene:
             touched[link.slot] = (a, b)  # the next query asks these two parts first
         uppers[link.slot] = (d, b.src.slot)
         return PairResult(d, b.name, tuple(map(float, p)), tuple(map(float, q)))
+
+    def _cached_exact(self, a: Body, b: Body, stats: dict):
+        """The BVH distance of the pair when _exact_cached has it for this relative pose, else None."""
+        A, B = a.src, b.src
+        hit = self._cache.get((id(a), id(b)))
+        if hit is None:
+            return None
+        rel = np.concatenate(((A._R.T @ B._R).ravel(), A._R.T @ (B._t - A._t)))
+        if not np.array_equal(hit[0], rel):
+            return None
+        stats["cached"] += 1
+        _, d, pa, qa = hit
+        return d, A._R @ pa + A._t, A._R @ qa + A._t
 
     def _exact_cached(self, a: Body, b: Body, stats: dict):
         """BVH distance, reused while the pair's relative pose is bit-identical (e.g. a base link and a fixed obstacle)."""

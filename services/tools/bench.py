@@ -118,7 +118,7 @@ def engine_cell(cell_path: str, rates: list[float], every: int, warm: int = 10) 
                     if o.motion:  # a worker takes poses apart from the joints: not timed
                         scene.set_obstacle(o.id, motion_pose(o.motion, tau))
                 t0 = clock()
-                budget = Budget.of(clock, budget_ns, t0)
+                budget = Budget.for_cycle(clock, budget_ns, t0)
                 for rr in cell.robots:
                     scene.set_robot(rr.id, trajs[rr.id].position(tau))
                 res = scene.query(r.id, budget=budget)

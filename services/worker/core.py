@@ -28,6 +28,10 @@ def parse_shard(text: str) -> tuple[int, int]:
 ZERO = (0.0, 0.0, 0.0)
 
 
+def _no_clock() -> int:
+    return 0
+
+
 @dataclass
 class _Pose:
     stamp_ns: int
@@ -153,18 +157,22 @@ class Worker:
         """How long ``ready`` may still wait for the other robots' joints."""
         return max(self.SAME_CYCLE_WAIT_NS - (now_ns - self.state.own_arrival_ns), 0)
 
-    def compute(self, timer=lambda: 0) -> DistanceReport | None:
+    def compute(self, timer=None) -> DistanceReport | None:
         """The report for the newest cycle of our robot's joints, or None if it was already done.
 
         ``timer`` (ns) measures compute time and is the clock of the query's time budget (the cell's, from
         the start of this call): a query that runs out of it reports a proven lower bound (exact false).
-        The default clock never advances, so the result is the exact one (tests, replay --check).
+        Without one there is no budget and the result is the exact one (tests, replay --check).
         """
         own = self.state.joints.get(self.robot)
         if own is None or own.cycle <= self.state.last_cycle:
             return None
+        budget = None
+        if timer is None:
+            timer = _no_clock
         t0 = timer()
-        budget = Budget.of(timer, self.budget_ns, t0)
+        if timer is not _no_clock:
+            budget = Budget.for_cycle(timer, self.budget_ns, t0)
         cycle, stamp = own.cycle, own.stamp_ns
         unknown = []
         inputs: dict[str, int] = {}
