@@ -112,7 +112,7 @@ def test_workers_and_shards_give_the_engine_answer(spawn, router, zsession, tmp_
         start_controller(spawn, router, path)
         w.wait(lambda: len(w.closest["ur5"]) > 300 and len(w.closest["ur10"]) > 300, what="closest of both robots")
         scene = Scene(cell)
-        checked = 0
+        checked = cut = 0
         lagged = 0
         for (rid, cycle), shards in sorted(w.reports.items())[50::40]:
             # each report names the cycle of every robot's joints it used
@@ -125,6 +125,13 @@ def test_workers_and_shards_give_the_engine_answer(spawn, router, zsession, tmp_
             if any(rep.inputs != used for rep in shards.values()):
                 continue  # shards of this cycle that saw different joints are not comparable to each other
             ref = scene.exhaustive(rid)
+            inexact = [rep for rep in shards.values() if not rep.exact]
+            for rep in inexact:
+                # its time budget ran out (four workers on two cores): proven lower bounds, never above the truth
+                assert all(v.distance <= ref.links[ln].distance + 1e-9 for ln, v in rep.links.items())
+                cut += 1
+            if inexact:
+                continue
             if rid == "ur10" and {"0of2", "1of2", "0of1"} <= set(shards):
                 # equal up to rounding: each worker's engine reaches a minimum by its own path (a certified hull
                 # value or the BVH distance, from what it carried over from its own last cycles)
@@ -137,7 +144,7 @@ def test_workers_and_shards_give_the_engine_answer(spawn, router, zsession, tmp_
                 for ln, v in rep.links.items():
                     assert abs(v.distance - ref.links[ln].distance) <= 1e-9
                 checked += 1
-        assert checked >= 10
+        assert checked >= 10, (checked, cut)
         # the robots moved: the distances seen are not one constant
         assert np.ptp([c.distance for c in w.closest["ur5"]]) > 0.05
         complete = [c for c in w.closest["ur10"] if c.complete]
