@@ -10,6 +10,11 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
+
+# Property tests check behaviour, not speed: on a loaded two-core machine drawing inputs is slow.
+settings.register_profile("cellguard", suppress_health_check=[HealthCheck.too_slow], deadline=None)
+settings.load_profile("cellguard")
 
 ROOT = Path(__file__).resolve().parent.parent
 CELLS = ROOT / "cells"

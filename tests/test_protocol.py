@@ -5,7 +5,7 @@ import math
 
 import msgspec
 import pytest
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from protocol import keys
@@ -30,6 +30,7 @@ from protocol.messages import (
 ids = st.from_regex(r"\A[A-Za-z0-9_.-]{1,20}\Z")
 
 
+@settings(suppress_health_check=[HealthCheck.too_slow], deadline=None)  # a loaded CI machine draws slowly; not a timing test
 @given(cell=ids, robot=ids, shard=ids, obstacle=ids, service=ids, inst=ids)
 def test_every_key_round_trips(cell, robot, shard, obstacle, service, inst):
     built = [
