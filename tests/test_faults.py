@@ -139,10 +139,12 @@ def stop_all(procs: dict) -> None:
             p.stop()
 
 
-def running(ev: Events, robot: str, since: float = 0.0, what: str = "") -> dict:
+def running(ev: Events, robot: str, since: float = 0.0, what: str = "", timeout: float = WAIT) -> dict:
     """The robot's next complete Closest and then an Override that lets it move."""
-    ev.wait(lambda e: e["kind"] == "Closest" and e["robot"] == robot and e["complete"], since=since, what=f"{robot} complete {what}")
-    return ev.wait(lambda e: e["kind"] == "Override" and e["robot"] == robot and not e["hold"], since=since, what=f"{robot} released {what}")
+    ev.wait(lambda e: e["kind"] == "Closest" and e["robot"] == robot and e["complete"], since=since, timeout=timeout,
+            what=f"{robot} complete {what}")
+    return ev.wait(lambda e: e["kind"] == "Override" and e["robot"] == robot and not e["hold"], since=since, timeout=timeout,
+                   what=f"{robot} released {what}")
 
 
 def test_a_worker_host_unplugged_holds_its_robot_and_heals_by_itself(spawn, hosts, tmp_path):
@@ -170,7 +172,8 @@ def test_a_worker_host_unplugged_holds_its_robot_and_heals_by_itself(spawn, host
         assert ev.of("Closest", since=cut + 2, robot="ur5", complete=True)  # the other robot's loop went on
         hosts.link("b", up=True)
         plugged = time.monotonic()
-        back = running(ev, "ur10", since=plugged, what="after the cable is back")
+        # Zenoh retries the lost peers with a growing backoff: on a loaded machine that can take a while
+        back = running(ev, "ur10", since=plugged, what="after the cable is back", timeout=3 * WAIT)
         assert all(p.alive() for p in procs.values()), {n: p.alive() for n, p in procs.items()}
         print(f"unplugged: ur10 incomplete after {1e3 * (inc['t'] - cut):.0f} ms, held (reason incomplete) after {1e3 * (hold['t'] - cut):.0f} ms; "
               f"released {back['t'] - plugged:.1f} s after the cable was back")

@@ -125,8 +125,10 @@ def test_a_storm_of_bad_inputs_is_refused_counted_and_moves_nothing(spawn, route
     sent = {s: sum(n.values()) for s, n in rep["by_service"].items()}
     for name in ("gateway", "aggregator", "decider", f"worker {held}/0of1", f"worker {free}/0of1"):
         got, want = counted[name]["total"] - baseline.get(name, 0), sent[name.split()[0]]
-        # a few more may be the cell's own (a report that came after its cycle went out incomplete)
-        assert want <= got <= want + 20 + want // 50, (name, got, want, counted[name])
+        # a few more may be the cell's own (a report that came after its cycle went out incomplete); at the gateway,
+        # the real decider's overrides refused while a forged decider also speaks (the more, the slower the machine)
+        own = counted[name]["kinds"].get("decider", 0) if name == "gateway" else 0
+        assert want <= got <= want + 20 + want // 50 + own, (name, got, want, counted[name])
     # the held robot: every command HOLD, and the simulator never saw it move
     cmds = [c for c in w.commands if c.robot == held]
     assert cmds and all(c.hold for c in cmds), [c for c in cmds if not c.hold][:3]
