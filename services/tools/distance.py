@@ -78,19 +78,25 @@ def parse_obstacle(text: str, cell):
         raise UsageError(f"--obstacle {oid}: {exc}") from None
 
 
+def posed_scene(cell, joints: dict, obstacles, models=None):
+    """The engine's scene of ``cell`` with robots at ``joints`` ({robot: q}) and obstacles at ``obstacles`` ((id, 4x4) pairs)."""
+    from services.common.engine import Scene
+
+    scene = Scene(cell, models)
+    for rid, q in joints.items():
+        scene.set_robot(rid, q)
+    for oid, T in obstacles:
+        scene.set_obstacle(oid, T)
+    return scene
+
+
 def run(args) -> int:
     try:
         cell, joints, poses = read_poses(args)
     except (CellError, UsageError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from services.common.engine import Scene
-
-    scene = Scene(cell)
-    for rid, q in joints.items():
-        scene.set_robot(rid, q)
-    for oid, T in poses:
-        scene.set_obstacle(oid, T)
+    scene = posed_scene(cell, joints, poses)
     results = {r.id: scene.query(r.id).as_json() for r in cell.robots}
     if args.json:
         print(json.dumps({"robots": results}, indent=2))

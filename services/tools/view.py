@@ -83,15 +83,11 @@ def render(cell, joints: dict, obstacles: dict, path: str, *, elev: float = 22.0
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     from services.common.bodies import body_meshes, body_poses, models_of, obstacle_body, robot_body
-    from services.common.engine import Scene
     from services.common.robot import TOOL_LINK
+    from services.tools.distance import posed_scene
 
     models = models_of(cell, models)
-    scene = Scene(cell, models)
-    for rid, q in joints.items():
-        scene.set_robot(rid, q)
-    for oid, T in obstacles.items():
-        scene.set_obstacle(oid, T)
+    scene = posed_scene(cell, joints, obstacles.items(), models)
     results = {r.id: scene.query(r.id) for r in cell.robots}
 
     meshes = body_meshes(cell, models)
