@@ -488,7 +488,7 @@ def run_cell(cell_path: str, count: int, rate: float, seed: int, record: str | N
     drift = max((max(abs(a - b) for a, b in zip(x, q[0])) for x in q), default=0.0)
     if drift > 1e-9:
         crashes.append(f"{held} moved by {drift:.3g} rad while held")
-    from services.recorder.core import read_info
+    from services.common.trace import read_info
 
     info = read_info(trace)
     if not info.complete:

@@ -140,7 +140,7 @@ def test_a_storm_of_bad_inputs_is_refused_counted_and_moves_nothing(spawn, route
         if c.robot == free and c.reason == "override" and not c.hold:
             assert any(cy == c.override_cycle and abs(v - c.value) <= 1e-9 for cy, v in decided), c
     # the trace is whole: every bad input is in it, as raw records beside the cell's
-    from services.recorder.core import read_info
+    from services.common.trace import read_info
 
     info = read_info(str(trace))
     assert info.complete and info.message_count > 4000

@@ -29,18 +29,10 @@ from protocol.messages import (
 )
 from services.common.bodies import body_poses
 from services.common.cell import load_cell, quat_matrix
-from services.recorder.core import (
-    META_CELL,
-    META_FILES,
-    TraceError,
-    TraceWriter,
-    body_frame,
-    make_provenance,
-    read_info,
-    read_messages,
-    viz_bodies_topic,
-    viz_transforms_topic,
-)
+from services.common.foxglove_view import body_frame, viz_bodies_topic, viz_transforms_topic
+from services.common.trace import META_CELL, META_FILES, TraceError, read_info, read_messages
+from services.recorder.core import TraceWriter
+from services.recorder.provenance import make_provenance
 
 CELL = "two_arm"
 T0 = 1_700_000_000_000_000_000

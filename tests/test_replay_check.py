@@ -10,7 +10,7 @@ import pytest
 from mcap.writer import Writer
 
 from conftest import ROOT, TWO_ARM, free_port
-from services.recorder.core import read_info, read_messages
+from services.common.trace import read_info, read_messages
 
 
 @pytest.fixture(scope="module")

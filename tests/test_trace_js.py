@@ -12,7 +12,7 @@ import pytest
 from mcap.reader import make_reader
 
 from conftest import ROOT
-from services.recorder.core import FRAME_TRANSFORMS, SCENE_UPDATE, viz_bodies_topic, viz_topic, viz_transforms_topic
+from services.common.foxglove_view import FRAME_TRANSFORMS, SCENE_UPDATE, viz_bodies_topic, viz_topic, viz_transforms_topic
 from test_replay_check import trace  # noqa: F401  (the module's real recorded run: `cellguard run --record`)
 
 JS = ROOT / "tests" / "js"

@@ -1,30 +1,32 @@
-"""Recording without a clock: samples to MCAP records, the provenance a trace embeds, and a reader that survives a cut file."""
+"""Recording without a clock: Zenoh samples to MCAP records, with the provenance a trace embeds and its 3D view."""
 
 from __future__ import annotations
 
-import hashlib
-import io
 import json
 import math
-import os
-import struct
-import xml.etree.ElementTree as ET
 from collections import Counter
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import IO, Iterable, Iterator
+from dataclasses import dataclass
+from typing import IO
 
 import msgspec
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
-from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import ENCODING, SCHEMA_VERSION, TYPE_OF_KIND, decode, json_schema
+from services.common.foxglove_view import (
+    FRAME_TRANSFORMS,
+    SCENE_UPDATE,
+    CellBodies,
+    closest_scene,
+    frame_transforms_schema,
+    scene_update_schema,
+    viz_bodies_topic,
+    viz_topic,
+    viz_transforms_topic,
+)
+from services.common.trace import BUNDLE_ATTACHMENT, BUNDLE_MEDIA_TYPE, CELL_MEDIA_TYPE, META_CELL, META_FILES, META_SUMMARY
+from services.recorder.provenance import Provenance, software_version
 
 # NOTES.md: zstd 64 KiB chunks gave the best size and read speed.
 CHUNK_SIZE = 64 * 1024
@@ -32,13 +34,6 @@ CHUNK_SIZE = 64 * 1024
 FLUSH_INTERVAL_NS = 250_000_000
 SCHEMA_ENCODING = "jsonschema"
 PROFILE = "cellguard"
-MAGIC = b"\x89MCAP0\r\n"
-
-# Metadata record names and the cell attachment's media type (read back by read_info).
-META_CELL = "cellguard"
-META_FILES = "cellguard.files"
-META_SUMMARY = "cellguard.summary"
-CELL_MEDIA_TYPE = "application/yaml"
 
 # Liveliness changes are not Zenoh samples; the recorder keeps them on their alive key under this schema.
 LIVELINESS_SCHEMA = "cellguard.Liveliness"
@@ -51,45 +46,6 @@ _LIVELINESS_JSON = {
     "required": ["alive"],
 }
 _ALIVE = {True: b'{"alive":true}', False: b'{"alive":false}'}
-
-# Records longer than this are treated as corruption when recovering a cut file.
-_RECORD_LIMIT = 1 << 31
-
-
-def software_version() -> str:
-    """The installed cellguard version, or the source tree's when it runs uninstalled."""
-    import importlib.metadata as md
-
-    try:
-        return md.version("cellguard")
-    except md.PackageNotFoundError:
-        pass
-    try:
-        import tomllib
-
-        data = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())
-        return str(data["project"]["version"]) + "+source"
-    except (OSError, KeyError, ValueError):
-        return "unknown"
-
-
-def git_commit() -> str | None:
-    """The commit of the checkout these sources come from, read from .git without running git."""
-    root = Path(__file__).resolve().parents[2] / ".git"
-    try:
-        head = (root / "HEAD").read_text().strip()
-        if not head.startswith("ref: "):
-            return head
-        ref = head[5:]
-        p = root / ref
-        if p.is_file():
-            return p.read_text().strip()
-        for line in (root / "packed-refs").read_text().splitlines():
-            if line.endswith(" " + ref):
-                return line.split()[0]
-    except OSError:
-        pass
-    return None
 
 
 def mcap_schema(cls) -> bytes:
@@ -108,169 +64,6 @@ def mcap_schema(cls) -> bytes:
         schema = out
     return json.dumps(schema, sort_keys=True).encode()
 
-
-# ----------------------------------------------------------------------------- provenance
-
-
-def sha256_file(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def urdf_meshes(urdf: str, geometry: str) -> list[str]:
-    """Mesh files a URDF's ``collision`` or ``visual`` elements reference, resolved to paths (missing ones too)."""
-    from services.common.cell import PACKAGE_PREFIX, resolve_package
-
-    out: list[str] = []
-    tree = ET.parse(urdf)
-    for el in tree.getroot().iter(geometry):
-        for mesh in el.iter("mesh"):
-            name = mesh.get("filename")
-            if not name:
-                continue
-            if name.startswith(PACKAGE_PREFIX):
-                try:
-                    path = resolve_package(name)
-                except FileNotFoundError:
-                    path = name
-            elif name.startswith("file://"):
-                path = name[len("file://"):]
-            else:
-                path = name if os.path.isabs(name) else os.path.join(os.path.dirname(urdf), name)
-            path = os.path.normpath(path)
-            if path not in out:
-                out.append(path)
-    return out
-
-
-def cell_files(cell) -> dict[str, str]:
-    """Every file the cell uses (URDFs, the meshes of the geometry each robot uses, tool and obstacle meshes) -> sha256 hex.
-
-    A file that cannot be read is listed with the reason instead of a hash, so the trace says it.
-    """
-    paths: list[str] = []
-    for r in cell.robots:
-        paths.append(r.urdf)
-        try:
-            paths += urdf_meshes(r.urdf, r.geometry)
-        except (OSError, ET.ParseError) as exc:
-            paths.append(f"{r.urdf} (meshes unreadable: {exc})")
-        if r.tool is not None:
-            paths.append(r.tool.mesh)
-    for o in cell.obstacles:
-        if o.mesh:
-            paths.append(o.mesh)
-    out: dict[str, str] = {}
-    for p in paths:
-        if p in out:
-            continue
-        try:
-            out[p] = sha256_file(p)
-        except OSError as exc:
-            out[p] = f"unreadable: {exc.strerror or exc}"
-    return out
-
-
-@dataclass(frozen=True)
-class Provenance:
-    """What a trace says about how it was made; written as metadata and the cell file as an attachment."""
-
-    cell_name: str
-    cell_file: str
-    cell_text: str
-    files: dict[str, str]
-    version: str
-    command: str
-    host: str
-    started_ns: int
-    commit: str | None = None
-    bundle: bytes = b""  # the cell with its non-package files (services.common.cellshare), so a trace replays alone
-
-    @property
-    def attachment_name(self) -> str:
-        return os.path.basename(self.cell_file) or f"{self.cell_name}.yaml"
-
-    def metadata(self) -> dict[str, str]:
-        m = {
-            "cell": self.cell_name,
-            "cell_file": self.cell_file,
-            "cell_attachment": self.attachment_name,
-            "cell_sha256": hashlib.sha256(self.cell_text.encode()).hexdigest(),
-            "version": self.version,
-            "command": self.command,
-            "host": self.host,
-            "started_ns": str(self.started_ns),
-            "schema_version": str(SCHEMA_VERSION),
-            "message_encoding": ENCODING,
-        }
-        if self.commit:
-            m["git_commit"] = self.commit
-        return m
-
-
-BUNDLE_ATTACHMENT = "cell-bundle.json"
-BUNDLE_MEDIA_TYPE = "application/json"
-
-
-def _bundle(cell) -> bytes:
-    from services.common.cellshare import bundle
-
-    try:
-        return bundle(cell)
-    except OSError:
-        return b""
-
-
-def trace_cell(path: str):
-    """The cell a trace was recorded with, rebuilt from its bundle attachment (no original files needed)."""
-    from services.common.cell import CellError
-    from services.common.cellshare import unbundle
-
-    info = read_info(path)
-    for a in info.attachments:
-        if a.name == BUNDLE_ATTACHMENT:
-            return unbundle(a.data)
-    raise CellError(f"{path}: the trace holds no {BUNDLE_ATTACHMENT} attachment (recorded by an older cellguard?)")
-
-
-def make_provenance(cell, argv: Iterable[str], host: str, started_ns: int) -> Provenance:
-    import shlex
-
-    return Provenance(
-        cell_name=cell.name,
-        cell_file=str(cell.path),
-        cell_text=cell.source,
-        files=cell_files(cell),
-        version=software_version(),
-        command=shlex.join(list(argv)),
-        host=host,
-        started_ns=started_ns,
-        commit=git_commit(),
-        bundle=_bundle(cell),
-    )
-
-
-# The 3D view (services.common.foxglove_view), named here too for the writer's callers.
-from services.common.foxglove_view import (  # noqa: E402,F401
-    CELL_FRAME,
-    FRAME_TRANSFORMS,
-    SCENE_UPDATE,
-    CellBodies,
-    body_frame,
-    closest_scene,
-    frame_transforms_schema,
-    pose_row,
-    scene_update_schema,
-    viz_bodies_topic,
-    viz_topic,
-    viz_transforms_topic,
-)
-
-
-# ----------------------------------------------------------------------------- writing
 
 # Every sample is checked against its type, but without decode()'s walk for non-finite numbers,
 # which is ~85% of decode's cost (6.7 of 7.5 us a JointState): a recorder keeps bytes, it acts on no value.
@@ -496,220 +289,3 @@ class TraceWriter:
         kinds = ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items())) or "none"
         raw = f"; raw: {self.raw['unknown']} unknown-key, {self.raw['undecodable']} undecodable" if self.raw else ""
         return f"{self.total} messages ({kinds}){raw}"
-
-
-# ----------------------------------------------------------------------------- reading
-
-
-class TraceError(Exception):
-    """A file that is not a readable MCAP trace at all (not merely cut short)."""
-
-
-@dataclass
-class TraceInfo:
-    """Everything but the messages: header, schemas, channels, metadata, attachments, counts, and whether the file is whole."""
-
-    path: str
-    complete: bool = False  # footer present: finished cleanly
-    stop_reason: str = ""  # why a cut file's reading stopped
-    profile: str = ""
-    library: str = ""
-    schemas: dict[int, Schema] = field(default_factory=dict)
-    channels: dict[int, Channel] = field(default_factory=dict)
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    attachments: list[Attachment] = field(default_factory=list)
-    message_count: int = 0
-    topic_counts: Counter = field(default_factory=Counter)
-    first_log_ns: int | None = None
-    last_log_ns: int | None = None
-
-    @property
-    def cell_text(self) -> str | None:
-        """The cell YAML the run used (its attachment), or None."""
-        name = self.metadata.get(META_CELL, {}).get("cell_attachment")
-        for a in self.attachments:
-            if a.name == name or (name is None and a.media_type == CELL_MEDIA_TYPE):
-                return a.data.decode("utf-8", "replace")
-        return None
-
-    @property
-    def cell_name(self) -> str | None:
-        return self.metadata.get(META_CELL, {}).get("cell")
-
-
-class _Scan:
-    """Walks an MCAP file record by record, stopping quietly at the first incomplete or corrupt record."""
-
-    def __init__(self, f: IO[bytes]):
-        self.f = f
-        self.complete = False
-        self.stop_reason = ""
-        if f.read(len(MAGIC)) != MAGIC:
-            raise TraceError("not an MCAP file (bad magic)")
-
-    def records(self, skip_attachments: bool = False) -> Iterator[object]:
-        data_end = False
-        while True:
-            head = self.f.read(9)
-            if len(head) < 9:
-                self.stop_reason = "file ends without a footer" if not head else "file ends inside a record header"
-                return
-            opcode, length = struct.unpack("<BQ", head)
-            if length > _RECORD_LIMIT:
-                self.stop_reason = f"corrupt record (opcode {opcode}, length {length})"
-                return
-            if skip_attachments and opcode == Opcode.ATTACHMENT:
-                here = self.f.tell()
-                if self.f.seek(0, io.SEEK_END) < here + length:
-                    self.stop_reason = "file ends inside a record"
-                    return
-                self.f.seek(here + length)
-                continue
-            body = self.f.read(length)
-            if len(body) < length:
-                self.stop_reason = "file ends inside a record"
-                return
-            if data_end and opcode != Opcode.FOOTER:
-                continue  # the summary section repeats what the data section held
-            try:
-                yield from self._parse(opcode, body)
-            except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
-                # zstd errors are ValueErrors; a torn chunk with an intact length is still a stop
-                self.stop_reason = f"unreadable record (opcode {opcode}): {exc}"
-                return
-            if opcode == Opcode.DATA_END:
-                data_end = True
-            elif opcode == Opcode.FOOTER:
-                self.complete = self.f.read(len(MAGIC)) == MAGIC
-                self.stop_reason = "" if self.complete else "file ends inside the closing magic"
-                return
-
-    @staticmethod
-    def _parse(opcode: int, body: bytes) -> Iterator[object]:
-        s = ReadDataStream(io.BytesIO(body))
-        if opcode == Opcode.CHUNK:
-            # Parse the whole chunk before yielding any of it: a bad chunk yields nothing.
-            yield from breakup_chunk(Chunk.read(s), validate_crc=True)
-        elif opcode == Opcode.MESSAGE:
-            yield Message.read(s, len(body))
-        elif opcode == Opcode.SCHEMA:
-            yield Schema.read(s)
-        elif opcode == Opcode.CHANNEL:
-            yield Channel.read(s)
-        elif opcode == Opcode.METADATA:
-            yield Metadata.read(s)
-        elif opcode == Opcode.ATTACHMENT:
-            yield Attachment.read(s)
-        elif opcode == Opcode.HEADER:
-            yield Header.read(s)
-        elif opcode == Opcode.DATA_END:
-            yield DataEnd.read(s)
-        elif opcode == Opcode.FOOTER:
-            yield Footer.read(s)
-
-
-def _open(source) -> tuple[IO[bytes], bool]:
-    if hasattr(source, "read"):
-        return source, False
-    try:
-        return open(source, "rb"), True
-    except OSError as exc:
-        raise TraceError(f"cannot open {source}: {exc.strerror or exc}") from None
-
-
-def read_messages(source, topics: Iterable[str] | None = None) -> Iterator[tuple[Schema | None, Channel, Message]]:
-    """Yield ``(schema, channel, message)`` for every message of an MCAP file, in file order.
-
-    Works on finished files and on files cut short (kill -9, full disk): it yields everything
-    up to the last complete chunk and stops there without raising. A cellguard recording is
-    written by one thread with a monotonic clock, so file order is log-time order.
-
-    :param source: a path or a binary stream positioned at the start of the file.
-    :param topics: if given, only messages on these topics.
-    :raises TraceError: when the source is not an MCAP file at all.
-    """
-    f, close = _open(source)
-    try:
-        wanted = set(topics) if topics is not None else None
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
-        for rec in _Scan(f).records(skip_attachments=True):
-            if isinstance(rec, Message):
-                ch = channels.get(rec.channel_id)
-                if ch is None or (wanted is not None and ch.topic not in wanted):
-                    continue
-                yield schemas.get(ch.schema_id), ch, rec
-            elif isinstance(rec, Channel):
-                channels[rec.id] = rec
-            elif isinstance(rec, Schema):
-                schemas[rec.id] = rec
-    finally:
-        if close:
-            f.close()
-
-
-def read_info(source) -> TraceInfo:
-    """Scan a (possibly cut) MCAP file for everything but the message payloads."""
-    f, close = _open(source)
-    info = TraceInfo(path=str(getattr(source, "name", source)))
-    try:
-        scan = _Scan(f)
-        for rec in scan.records():
-            if isinstance(rec, Message):
-                info.message_count += 1
-                ch = info.channels.get(rec.channel_id)
-                if ch is not None:
-                    info.topic_counts[ch.topic] += 1
-                if info.first_log_ns is None or rec.log_time < info.first_log_ns:
-                    info.first_log_ns = rec.log_time
-                if info.last_log_ns is None or rec.log_time > info.last_log_ns:
-                    info.last_log_ns = rec.log_time
-            elif isinstance(rec, Channel):
-                info.channels[rec.id] = rec
-            elif isinstance(rec, Schema):
-                info.schemas[rec.id] = rec
-            elif isinstance(rec, Metadata):
-                info.metadata[rec.name] = dict(rec.metadata)
-            elif isinstance(rec, Attachment):
-                info.attachments.append(rec)
-            elif isinstance(rec, Header):
-                info.profile, info.library = rec.profile, rec.library
-        info.complete = scan.complete
-        info.stop_reason = scan.stop_reason
-    finally:
-        if close:
-            f.close()
-    return info
-
-
-# ----------------------------------------------------------------------------- logging
-
-
-def read_channels(source) -> dict[int, Channel]:
-    """The channels of a trace: from the summary when the file is whole (fast), else by scanning what is there."""
-    f, close = _open(source)
-    try:
-        if f.seekable():
-            f.seek(0, io.SEEK_END)
-            size = f.tell()
-            if size >= 2 * len(MAGIC):
-                f.seek(size - len(MAGIC))
-                if f.read(len(MAGIC)) == MAGIC:
-                    from mcap.reader import SeekingReader
-
-                    try:
-                        f.seek(0)
-                        summary = SeekingReader(f).get_summary()
-                    except (McapError, ValueError, struct.error):
-                        summary = None
-                    if summary is not None and summary.channels:
-                        return dict(summary.channels)
-            f.seek(0)
-        channels: dict[int, Channel] = {}
-        for rec in _Scan(f).records(skip_attachments=True):
-            if isinstance(rec, Channel):
-                channels[rec.id] = rec
-        return channels
-    finally:
-        if close:
-            f.close()

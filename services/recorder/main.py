@@ -58,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
     from services.common.cell import CellError, load_cell
     from services.common.zenoh_io import instance_id, open_session
     from services.common.loglimit import LogLimiter
-    from services.recorder.core import TraceWriter, make_provenance
+    from services.recorder.core import TraceWriter
+    from services.recorder.provenance import make_provenance
 
     try:
         cell = load_cell(args.cell)
@@ -168,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
     secs = (now - started) / 1e9
     if failure is not None:
         print(f"error: writing {out_path} failed after {secs:.1f} s ({failure.strerror or failure}); "
-              f"it reads back up to the last flush with services.recorder.core.read_messages", file=sys.stderr, flush=True)
+              f"it reads back up to the last flush with services.common.trace.read_messages", file=sys.stderr, flush=True)
     else:
         print(f"recorder: {tw.summary_line()} in {secs:.1f} s -> {out_path}", flush=True)
     from services.common.zenoh_io import shutdown_watchdog

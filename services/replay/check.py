@@ -52,7 +52,7 @@ class CheckResult:
 
 
 def _load(path: str):
-    from services.recorder.core import read_messages
+    from services.common.trace import read_messages
 
     out = []
     for _schema, ch, m in read_messages(path):
@@ -73,7 +73,7 @@ def _load(path: str):
 
 def check(path: str) -> CheckResult:
     """Raise Mismatch at the first difference; return the counts otherwise."""
-    from services.recorder.core import trace_cell
+    from services.common.trace import trace_cell
 
     cell = trace_cell(path)
     msgs = _load(path)

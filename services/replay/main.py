@@ -55,7 +55,7 @@ def _err(msg: str) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.check:
         from services.common.cell import CellError
-        from services.recorder.core import TraceError
+        from services.common.trace import TraceError
         from services.replay.check import Mismatch, check
 
         try:
@@ -74,8 +74,8 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from protocol import keys
+    from services.common.trace import TraceError, read_channels, read_messages
     from services.common.zenoh_io import instance_id, open_session
-    from services.recorder.core import TraceError, read_channels, read_messages
     from services.replay.core import Pacer, Selection, Tally, channel_encoding, channel_kind, parse_replace
 
     if not os.path.isfile(args.file):

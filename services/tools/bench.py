@@ -445,7 +445,7 @@ def recorder_live(topics: int, rate: float, seconds: float) -> dict:
     from protocol import keys
     from protocol.messages import JointState, encode
     from services.common.zenoh_io import make_config
-    from services.recorder.core import read_messages
+    from services.common.trace import read_messages
 
     cell = "two_arm"
 

@@ -17,7 +17,7 @@ def series(path: str) -> dict:
     from protocol import keys
     from protocol.errors import ProtocolError
     from protocol.messages import Closest, JointState, Override, decode
-    from services.recorder.core import read_messages
+    from services.common.trace import read_messages
 
     from services.launcher.core import SafetyCost
 
@@ -55,7 +55,7 @@ def series(path: str) -> dict:
     nominal = {}
     try:
         from services.common.program import trajectory
-        from services.recorder.core import trace_cell
+        from services.common.trace import trace_cell
 
         tc = trace_cell(path)
         nominal = {r.id: trajectory(r).duration for r in tc.robots} if tc is not None else {}
