@@ -115,6 +115,29 @@ class Aggregator:
                 out.append(self._publish(rid, r.last_cycle + 1, complete=False))
         return out
 
+    def restore(self, robot: str, after: Closest | None = None) -> None:
+        """Start ``robot`` afresh on its next reports, remembering the motion of ``after``, its recorded previous Closest.
+
+        For replay, which feeds the same step one cycle's recorded reports at a time: no cycle of the robot
+        waits and none counts as published, so reports of any cycle complete it anew. The stamp, speed and
+        acceleration that the next Closest's acceleration and jerk are differences to become ``after``'s, and
+        so does the separation direction used in contact, unless its witness points coincide. With ``after``
+        None the motion memory stays as it is.
+
+        :param robot: a robot of the cell.
+        :param after: the robot's complete Closest published before the one to make again, or None.
+        :raises KeyError: for a robot the cell does not have.
+        """
+        r = self.robots[robot]
+        if after is not None:
+            r.last_stamp_ns, r.last_speed, r.last_accel = after.stamp_ns, after.link_speed, after.link_accel
+            gap = np.array(after.other_point) - np.array(after.point)  # as _publish computes it
+            norm = float(np.linalg.norm(gap))
+            if norm > 1e-9:
+                r.last_normal = tuple(float(x) for x in gap / norm)
+        r.pending.clear()
+        r.last_cycle = -1
+
     def _refuse(self, why: str, kind: str) -> str:
         self.rejected += 1
         self.refused[kind] = self.refused.get(kind, 0) + 1

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Iterable
 
 from protocol.messages import Closest, Override
 from services.common.cell import Cell, PolicySpec, self_horizon
@@ -393,6 +394,22 @@ class Decider:
             return []
         self._resumes.append(ident)
         return self.resume(msg.robot, now_ns)
+
+    def restore(self, overrides: Iterable[Override]) -> None:
+        """Set when this decider began listening from the Overrides a recorded one published, for replay.
+
+        The decider's start is the one thing of its state a trace does not carry; the rest follows from
+        calling the steps again (see the class docstring). It is put one deadline and a nanosecond before the
+        earliest recorded Override: no robot was then held for a deadline before it. The rest of the state
+        is left as it is, so call this on a fresh Decider.
+
+        :param overrides: the recorded Overrides of this decider (a policy other than "off").
+        :raises ValueError: when there are none.
+        """
+        stamps = [o.stamp_ns for o in overrides]
+        if not stamps:
+            raise ValueError("no recorded Override to restore the decider's start from")
+        self.start_ns = min(stamps) - self.deadline_ns - 1
 
     def self_zone(self, robot: str, closing: float) -> float:
         """Upper bound of the self-collision zone for a pair of the robot's own links closing at ``closing`` m/s.

@@ -89,7 +89,7 @@ def check(path: str) -> CheckResult:
 
 def _check_workers(cell, msgs, res: CheckResult) -> None:
     from services.common.engine import Scene
-    from services.worker.core import Worker, _Pose
+    from services.worker.core import Worker
 
     joints = {(m.robot, m.cycle): m for _, k, _, m in msgs if k.kind == "joints"}
     poses = {(m.obstacle, m.stamp_ns): m for _, k, _, m in msgs if k.kind == "obstacle_pose"}
@@ -107,9 +107,7 @@ def _check_workers(cell, msgs, res: CheckResult) -> None:
         if rep.robot not in js or any(v is None for v in js.values()) or any(v is None for v in ps.values()):
             res.skipped["distance reports"] += 1
             continue
-        w.state.joints = dict(js)
-        w.state.poses = {o: _Pose.of(p) for o, p in ps.items()}
-        w.state.last_cycle = rep.cycle - rep.skipped - 1
+        w.restore(rep, js, ps)
         got = w.compute()
         if rep.exact:
             _same_report(topic, rep, got)
@@ -190,14 +188,11 @@ def _check_aggregator(cell, msgs, res: CheckResult) -> None:
         if prev is None:
             m = msgspec.structs.replace(m, link_accel=0.0, link_jerk=0.0)  # the first: nothing to difference with
             res.skipped["first closest of a robot (acceleration and jerk need the one before)"] += 1
-        else:
-            _seed(agg, prev)
+        agg.restore(m.robot, prev)
         reps = [rep for _, rep in reports.get((m.robot, m.cycle), [])]
         if not reps:
             res.skipped["closest"] += 1
             continue
-        agg.robots[m.robot].pending.clear()
-        agg.robots[m.robot].last_cycle = -1
         out = []
         for rep in reps:
             got, _ = agg.on_report(rep, t)
@@ -207,18 +202,6 @@ def _check_aggregator(cell, msgs, res: CheckResult) -> None:
             raise Mismatch(topic, m.cycle, "recorded a Closest, the aggregator step published none from the same reports")
         _same_closest(topic, m, mine[-1])
         res.closest += 1
-
-
-def _seed(agg, prev: Closest) -> None:
-    """The aggregator's memory of a robot as it was right after publishing ``prev``."""
-    import numpy as np
-
-    r = agg.robots[prev.robot]
-    r.last_stamp_ns, r.last_speed, r.last_accel = prev.stamp_ns, prev.link_speed, prev.link_accel
-    gap = np.array(prev.other_point) - np.array(prev.point)  # as the aggregator computes it
-    norm = float(np.linalg.norm(gap))
-    if norm > 1e-9:
-        r.last_normal = tuple(float(x) for x in gap / norm)
 
 
 def _same_closest(topic: str, want: Closest, got: Closest) -> None:
@@ -248,8 +231,7 @@ def _check_decider(cell, msgs, res: CheckResult) -> None:
         return
     first = decided[0][2]
     dec = Decider(cell, first.policy, first.law, start_ns=None)
-    # the decider started at most one deadline before its first output (robots it never heard of are held then)
-    dec.start_ns = min(m.stamp_ns for _, _, m in decided) - dec.deadline_ns - 1
+    dec.restore(m for _, _, m in decided)
     # Each Override names the cycle of its Closest and carries the decider time it was made at:
     # replay in decider time, not in the order some subscriber happened to receive things.
     closest: dict[tuple[str, int], Closest] = {(m.robot, m.cycle): m for _, k, _, m in msgs if k.kind == "closest"}

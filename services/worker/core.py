@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Mapping
 
 import numpy as np
 
@@ -137,6 +138,19 @@ class Worker:
         except ValueError as exc:
             return self._refuse(f"pose of {msg.obstacle}: {exc}", "range")
         return None
+
+    def restore(self, report: DistanceReport, joints: Mapping[str, JointState], poses: Mapping[str, ObstaclePose]) -> None:
+        """Put the worker where it stood just before it computed ``report``, a recorded report of its shard, so that
+        ``compute()`` makes it again: for replay, which feeds the same step the inputs the report names.
+
+        :param report: the recorded DistanceReport; its ``cycle`` and ``skipped`` give the cycle computed before it.
+        :param joints: per robot, the recorded JointState of the cycle ``report.inputs`` names.
+        :param poses: per dynamic obstacle, the recorded ObstaclePose of the stamp ``report.poses`` names.
+        :raises ValueError: for a pose whose orientation is not a rotation.
+        """
+        self.state.joints = dict(joints)
+        self.state.poses = {o: _Pose.of(p) for o, p in poses.items()}
+        self.state.last_cycle = report.cycle - report.skipped - 1
 
     def _refuse(self, why: str, kind: str) -> str:
         self.state.rejected += 1
