@@ -180,3 +180,48 @@ def test_a_cycle_whose_joints_were_not_recorded_leaves_the_next_cycles_checkable
     out = check(bad)
     assert out.returncode == 1 and f"at cycle {target['cycle']}" in out.stderr and "link_accel" in out.stderr, out.stderr
 
+
+
+def test_an_undecodable_record_is_counted_and_fails_the_check(trace, tmp_path):
+    """A record on a message key that does not decode is checked by nothing: the check says how many and fails."""
+    hit = {}
+
+    def garble(topic, data):
+        if hit or not topic.endswith("/ur5/joints"):
+            return None
+        d = json.loads(data)
+        if d["cycle"] < 100:
+            return None
+        hit.update(topic=topic, cycle=d["cycle"])
+        return b'{"cell":"two_arm","robot":"ur5"}'  # no JointState
+
+    bad = tmp_path / "undecodable.mcap"
+    rewrite(trace, bad, garble)
+    assert hit
+    out = check(bad)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "undecodable records on message keys: 1 (1 joints)" in out.stderr and hit["topic"] in out.stderr, out.stderr
+    assert "recomputed and equal" in out.stderr  # the rest was checked all the same
+
+
+def test_the_check_counts_each_undecodable_record_by_kind(tmp_path):
+    from protocol import keys
+    from protocol.messages import encode
+    from services.common.cell import load_cell
+    from services.replay.check import CheckResult, Undecodable, _load, check as check_trace
+    from test_recorder import CELL, MS, T0, joint, write_trace
+
+    good = [(keys.joints(CELL, "ur5"), encode(joint("ur5", c, T0 + c * 4 * MS)), T0 + c * 4 * MS) for c in range(3)]
+    bad = [(keys.joints(CELL, "ur5"), b"{not json", T0 + 20 * MS),
+           (keys.override(CELL, "ur10"), b'{"cell":"two_arm"}', T0 + 21 * MS),
+           (keys.joints(CELL, "ur10"), b"[]", T0 + 22 * MS),
+           ("cellguard/two_arm/no/such/key", b"anything", T0 + 23 * MS)]  # no message key: not the check's to decode
+    path = tmp_path / "t.mcap"
+    write_trace(path, good, extra=bad, cell=load_cell(TWO_ARM))
+    res = CheckResult()
+    assert len(_load(str(path), res)) == 3
+    assert dict(res.undecodable) == {"joints": 2, "override": 1}
+    assert res.first_undecodable.startswith(f"on {keys.joints(CELL, 'ur5')} at log time {T0 + 20 * MS}:")
+    with pytest.raises(Undecodable) as exc:
+        check_trace(str(path))
+    assert sum(exc.value.result.undecodable.values()) == 3 and "undecodable records on message keys: 3 (2 joints, 1 override)" in str(exc.value)

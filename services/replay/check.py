@@ -11,6 +11,9 @@ depend on how far the search got in the time it had, which no replay reproduces:
 given (the aggregator and decider checks use it as recorded) and checked as a bound, the exact value
 recomputed without a budget being no smaller than each recorded distance (overall, per link and the
 self pair).
+
+A record on a message key that does not decode is input to no step and output of none that could be
+compared: the check counts such records and fails on them (Undecodable) after checking the rest.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import msgspec
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import TYPE_OF_KIND, Closest, DistanceReport, Override, encode, decode
+from services.common.trace import TraceError, read_messages, trace_cell
 
 DIST_TOL = 1e-9
 FLOAT_TOL = 1e-9
@@ -41,6 +45,8 @@ class CheckResult:
     overrides: int = 0
     bounds: int = 0  # inexact reports: recomputed exact values >= the recorded bounds
     skipped: dict = field(default_factory=lambda: defaultdict(int))  # outputs whose inputs the trace lacks
+    undecodable: dict = field(default_factory=lambda: defaultdict(int))  # records on message keys that do not decode, per kind
+    first_undecodable: str = ""  # where the first of them is, and why
 
     def line(self) -> str:
         s = f"replay --check: {self.reports} distance reports, {self.closest} closest, {self.overrides} overrides recomputed and equal"
@@ -51,9 +57,25 @@ class CheckResult:
         return s
 
 
-def _load(path: str):
-    from services.common.trace import read_messages
+class Undecodable(TraceError):
+    """Records on message keys of the trace do not decode: the check cannot vouch for them, so it does not pass.
 
+    Everything else was checked and found equal (``result`` has the counts of both).
+    """
+
+    def __init__(self, result: CheckResult):
+        n = sum(result.undecodable.values())
+        kinds = ", ".join(f"{c} {k}" for k, c in sorted(result.undecodable.items()))
+        super().__init__(f"replay --check: undecodable records on message keys: {n} ({kinds}), the first {result.first_undecodable}; "
+                         f"the check cannot vouch for them. Of the rest: {result.line().partition(': ')[2]}")
+        self.result = result
+
+
+def _load(path: str, res: CheckResult | None = None):
+    """The trace's messages on cellguard message keys, decoded, as (log time, key, topic, message) in log-time order.
+
+    A record on such a key that does not decode is counted in ``res.undecodable`` (when given), never dropped silently.
+    """
     out = []
     for _schema, ch, m in read_messages(path):
         try:
@@ -65,22 +87,26 @@ def _load(path: str):
             continue
         try:
             out.append((m.log_time, k, ch.topic, decode(m.data, cls)))
-        except ProtocolError:
-            continue
+        except ProtocolError as exc:
+            if res is not None:
+                if not res.undecodable:
+                    res.first_undecodable = f"on {ch.topic} at log time {m.log_time}: {exc}"
+                res.undecodable[k.kind] += 1
     out.sort(key=lambda x: x[0])
     return out
 
 
 def check(path: str) -> CheckResult:
-    """Raise Mismatch at the first difference; return the counts otherwise."""
-    from services.common.trace import trace_cell
-
+    """Raise Mismatch at the first difference, else Undecodable when records on message keys do not decode;
+    return the counts otherwise."""
     cell = trace_cell(path)
-    msgs = _load(path)
     res = CheckResult()
+    msgs = _load(path, res)
     _check_workers(cell, msgs, res)
     _check_aggregator(cell, msgs, res)
     _check_decider(cell, msgs, res)
+    if res.undecodable:
+        raise Undecodable(res)
     return res
 
 
