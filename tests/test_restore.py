@@ -3,24 +3,13 @@
 import msgspec
 import pytest
 
-from conftest import PANEL, TWO_ARM
+from conftest import PANEL
 from protocol.messages import Closest, DistanceReport, ObstaclePose, Override, encode
 from services.aggregator.core import Aggregator
 from services.common.cell import load_cell
-from services.common.engine import Scene
 from services.decider.core import Decider
 from services.worker.core import Worker
-from test_worker_aggregator import MS, Q5, Q10, js, report
-
-
-@pytest.fixture(scope="module")
-def two_arm():
-    return load_cell(TWO_ARM)
-
-
-@pytest.fixture(scope="module")
-def scene(two_arm):
-    return Scene(two_arm)
+from test_worker_aggregator import MS, Q5, Q10, js, report, scene, two_arm  # noqa: F401  (scene, two_arm: fixtures)
 
 
 def same(a, b) -> bool:
