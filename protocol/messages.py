@@ -20,7 +20,8 @@ from protocol.errors import ProtocolError
 #       positions (``positions``: where it is along its program, for yielding); Override names the
 #       decider instance that made it (``decider``: the gateway follows one). Later, with defaults
 #       (version-3 traces without them decode as exact): DistanceReport and Closest carry ``exact``
-#       and ``gap`` (a query whose time budget ran out reports a proven lower bound).
+#       and ``gap`` (a query whose time budget ran out reports a proven lower bound); then ``max_speed``
+#       (the robot's fastest point, for the decider's bound on late data; None in older traces: unknown).
 SCHEMA_VERSION = 3
 
 # The same name is used as the Zenoh encoding and the MCAP message encoding.
@@ -114,6 +115,9 @@ class DistanceReport(Message, frozen=True, kw_only=True):
     exact: Annotated[bool, _doc("false: the query's time budget ran out, and distance, the link minima and self_pair may be proven "
                                 "lower bounds (never above the true values); link and other name the pair the bound is from")] = True
     gap: Annotated[float, msgspec.Meta(ge=0.0, description="m: the true minimum lies in [distance, distance + gap]; 0 when exact")] = 0.0
+    max_speed: Annotated[Annotated[float, msgspec.Meta(ge=0.0)] | None,
+                         _doc("m/s: no point of the robot's bodies moved faster at stamp_ns (from the joint velocities "
+                              "and the bodies' bounding spheres); None: unknown")] = None
 
 
 class Closest(Message, frozen=True, kw_only=True):
@@ -140,6 +144,9 @@ class Closest(Message, frozen=True, kw_only=True):
     exact: Annotated[bool, _doc("false: a shard's query ran out of time: distance and self_pair may be proven lower bounds "
                                 "(never above the true values)")] = True
     gap: Annotated[float, msgspec.Meta(ge=0.0, description="m: the true minimum lies in [distance, distance + gap]; 0 when exact")] = 0.0
+    max_speed: Annotated[Annotated[float, msgspec.Meta(ge=0.0)] | None,
+                         _doc("m/s: no point of the robot's bodies moved faster at stamp_ns (from the joint velocities "
+                              "and the bodies' bounding spheres); None: unknown")] = None
 
 
 class Override(Message, frozen=True, kw_only=True):

@@ -440,12 +440,13 @@ def test_a_restarted_gateway_counting_cycles_from_zero_is_not_stale(cell):
 
 def test_no_input_within_the_deadline_holds_every_robot(cell):
     dec = Decider(cell, start_value=1.0, start_ns=T0)
-    assert dec.deadline_ns == 20 * MS
-    assert dec.tick(T0 + 20 * MS) == []
-    out = dec.tick(T0 + 21 * MS)
+    D = dec.deadline_ns
+    assert D == 50 * MS  # the cell's default policy.deadline_s
+    assert dec.tick(T0 + D) == []  # never heard of: nothing to bound, held at the deadline
+    out = dec.tick(T0 + D + MS)
     assert [(o.robot, o.hold, o.reason, o.value, o.cycle) for o in out] == [("ur5", True, "deadline", 0.0, 0), ("ur10", True, "deadline", 0.0, 0)]
-    assert dec.tick(T0 + 30 * MS) == []  # once per deadline, not every tick
-    assert len(dec.tick(T0 + 42 * MS)) == 2
+    assert dec.tick(T0 + D + 10 * MS) == []  # once per deadline, not every tick
+    assert len(dec.tick(T0 + 2 * D + 2 * MS)) == 2
 
 
 def test_deadline_after_data_carries_the_last_cycle_and_never_raises(cell):
@@ -453,10 +454,14 @@ def test_deadline_after_data_carries_the_last_cycle_and_never_raises(cell):
     m = closest(0.3, 0.2, cycle=7)
     v = dec.on_closest(m, m.stamp_ns + LAT)[0].value
     t = m.stamp_ns + LAT
-    assert dec.tick(t + 20 * MS) == []
-    (o,) = dec.tick(t + 21 * MS)[:1]
-    assert (o.robot, o.cycle, o.hold, o.reason, o.distance) == ("ur5", 7, True, "deadline", 0.3)
-    m2 = closest(0.3, 0.0, cycle=8, stamp_ns=t + 30 * MS)
+    D = dec.deadline_ns
+    # no max_speed on the data: nothing bounds the motion since, so the first late cycle holds
+    (o,) = dec.tick(t + dec.late_ns + 1)
+    assert (o.robot, o.cycle, o.hold, o.reason) == ("ur5", 7, True, "late")
+    assert dec.tick(t + D) == []
+    (o,) = dec.tick(t + D + MS)[:1]
+    assert (o.robot, o.cycle, o.hold, o.reason) == ("ur5", 7, True, "deadline") and o.distance <= 0.3
+    m2 = closest(0.3, 0.0, cycle=8, stamp_ns=t + D + 10 * MS)
     o = dec.on_closest(m2, m2.stamp_ns + LAT)[0]
     assert not o.hold and o.value == RESTART_VALUE < v
 
@@ -512,11 +517,15 @@ def _scenario(cell):
             d = 0.25 + 0.2 * math.sin(k / 37.0 + len(robot))
             s = 0.4 * math.cos(k / 37.0 + len(robot))
             m = closest(d, s, cycle=k, stamp_ns=t, robot=robot, link_speed=abs(s) + 0.6, complete=k % 211 != 5)
+            m = msgspec.structs.replace(m, max_speed=abs(s) + 0.6)
             out += dec.on_closest(m, t + LAT + (k % 5) * MS)
         if k == 300:
             out += dec.resume("ur5", t)
         if k % 150 == 149:
-            t += 40 * MS  # a gap: every robot past its deadline
+            t += 60 * MS  # a gap: every robot past its deadline
+        if k % 150 == 70:
+            t += 12 * MS
+            out += dec.tick(t)  # late, within the deadline: decided on the motion bound
         out += dec.tick(t + 4 * MS)
     return [encode(o) for o in out]
 
@@ -525,7 +534,7 @@ def test_the_same_inputs_give_bit_identical_overrides(cell):
     a, b = _scenario(cell), _scenario(cell)
     assert len(a) > 1000 and a == b
     reasons = {msgspec.json.decode(x)["reason"] for x in a}
-    assert reasons >= {"warning", "receding", "clear", "incomplete", "deadline"}
+    assert reasons >= {"warning", "receding", "clear", "incomplete", "deadline", "late"}
 
 
 def test_good_data_after_a_fault_never_restores_more_than_before(cell):

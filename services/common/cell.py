@@ -118,7 +118,7 @@ class PolicySpec:
     cushion: float = 0.02
     hysteresis: float = 0.02
     auto_resume: bool = True
-    deadline_s: float = 0.02
+    deadline_s: float = 0.05  # no good Closest for this long: HOLD; before, late data is decided on the motion bound
     # A robot's own links against each other: hold at self_d_min, slow inside self_d_max. A
     # robot's links pass each other closely by design (a wrist folds within centimetres of its
     # forearm), so the zone for self-collision is far smaller than the one for other objects.
@@ -128,6 +128,9 @@ class PolicySpec:
     # ms a worker's query may take per cycle (FK included) before it stops on a proven lower bound
     # (exact: false); None: BUDGET_SHARE of the cycle period (see query_budget_ns)
     budget_ms: float | None = None
+    # m/s^2: the fastest any point of a robot speeds up, for the decider's bound on late data (industrial arms reach
+    # 10-15 m/s^2 at the tool; the shipped programs' smoothstep moves up to about 10)
+    late_accel: float = 20.0
 
 
 SELF_HORIZON = 0.1  # m: own-link pairs farther than this are proven so, not measured

@@ -191,6 +191,7 @@ class RobotModel:
         self._meshes: dict[str, trimesh.Trimesh] | None = None
         self._self_excluded: dict[tuple[str, str], str] | None = None
         self._factors = [_joint_factors(j) for j in self._chain]
+        self._speed_terms: list[tuple[str, list[tuple[int, bool, float]], np.ndarray, float]] | None = None
 
     def _joint_ancestors(self) -> dict[str, list[int]]:
         """For each link, the indices in the chain of the moving joints between the root and it."""
@@ -344,3 +345,37 @@ class RobotModel:
                 vy += rate * ay
                 vz += rate * az
         return np.array([vx, vy, vz])
+
+    def speed_bound(self, poses: dict[str, np.ndarray], qd) -> float:
+        """No point of this robot's bodies moves faster than this, m/s, at joint velocities ``qd`` with its links at
+        ``poses`` (this model's ``poses(q)``).
+
+        A point p of a body moves at sum_k rate_k * axis_k x (p - o_k) over the moving joints k above it, so
+        |v| <= sum_k |rate_k| * (|c - o_k| + r) with (c, r) the body's bounding sphere (a prismatic joint adds
+        |rate_k|). The largest over the bodies; a handful of float operations per body and joint.
+        """
+        if self._speed_terms is None:
+            terms = []
+            for ln, mesh in self.link_meshes().items():
+                v = np.asarray(mesh.vertices, dtype=float)
+                c = (v.min(axis=0) + v.max(axis=0)) / 2
+                r = float(np.max(np.linalg.norm(v - c, axis=1))) * (1 + 1e-12)
+                joints = [(k, self._chain[k].kind == "revolute", abs(self._chain[k].multiplier)) for k in self._ancestors[ln]]
+                terms.append((ln, joints, c, r))
+            self._speed_terms = terms
+        best = 0.0
+        for ln, joints, c, r in self._speed_terms:
+            T = poses[ln]
+            cx = T[0, 0] * c[0] + T[0, 1] * c[1] + T[0, 2] * c[2] + T[0, 3]
+            cy = T[1, 0] * c[0] + T[1, 1] * c[1] + T[1, 2] * c[2] + T[1, 3]
+            cz = T[2, 0] * c[0] + T[2, 1] * c[1] + T[2, 2] * c[2] + T[2, 3]
+            v = 0.0
+            for k, revolute, mult in joints:
+                rate = abs(float(qd[self._chain[k].index])) * mult
+                if revolute:
+                    o = poses[self._chain[k].child]  # the joint's origin is where its child frame has it
+                    v += rate * (math.sqrt((cx - o[0, 3]) ** 2 + (cy - o[1, 3]) ** 2 + (cz - o[2, 3]) ** 2) + r)
+                else:
+                    v += rate
+            best = max(best, v)
+        return best

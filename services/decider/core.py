@@ -22,6 +22,8 @@ MIN_DEADLINE_CYCLES = 2  # a deadline shorter than this many gateway cycles woul
 _TINY_SEPARATION = 1e-9  # m: witness points this close give no direction
 _MIN_MEASURED = 1e-3  # adaptive_paper: |accel| (m/s^2) or |jerk| (m/s^3) below this is "not measured"
 _RESUME_MEMORY = 64  # resume requests remembered, so a resent request releases once
+LATE_CYCLES = 1.5  # a robot with no Closest for this many cycles is late: decided on the motion bound until the deadline
+TICK_REASONS = ("deadline", "late")  # Overrides that tick() makes (a replay calls tick at their stamps)
 
 _NS = 1_000_000_000
 
@@ -62,6 +64,8 @@ class _Robot:
     warning_ratio: float | None = None  # eq. (1)'s factor of the previous sample, when it reduced
     cause: str = ""  # the other object of the pair acted on
     d_min: float = 0.0  # the d_min of the pair acted on (self-collision has its own)
+    good: Closest | None = None  # the newest complete, finite, fresh Closest: where the motion bound starts
+    good_ns: int | None = None  # decider time it arrived
 
 
 def separation_speeds(msg: Closest) -> tuple[float | None, float]:
@@ -125,7 +129,9 @@ def explain(reason: str, cause: str, hold: bool) -> str:
         return f"blocked by {cause}"
     if reason == "warning" and cause:
         return f"slowed by {cause}"
-    if reason in ("incomplete", "stale", "deadline"):
+    if reason in ("late", "incomplete") and not hold:
+        return f"{reason} data: slowed on the motion bound"
+    if reason in ("incomplete", "stale", "deadline", "late"):
         return f"held: {reason} data"
     return reason
 
@@ -143,6 +149,27 @@ def coordinator_for(cell: Cell):
     if c is None:
         c = _COORDINATORS[key] = Coordinator(cell)
     return c.fresh()
+
+
+def obstacle_speeds(cell: Cell) -> dict[str, float]:
+    """Per dynamic obstacle, the fastest it moves, m/s, from its scripted motion (smoothstep moves peak at 1.5x the
+    mean speed); math.inf when that is not known (no script, or a script that turns it, which the simulator does
+    at once)."""
+    out = {}
+    for o in cell.obstacles:
+        if not o.dynamic:
+            continue
+        pts = o.motion.points if o.motion is not None else ()
+        v = 0.0 if pts else math.inf
+        for a, b in zip(pts, pts[1:]):
+            if (a.pose[:3, :3] != b.pose[:3, :3]).any():
+                v = math.inf
+            elif b.t > a.t:
+                v = max(v, 1.5 * float(math.dist(a.pose[:3, 3], b.pose[:3, 3])) / (b.t - a.t))
+        if o.motion is not None and o.motion.loop and len(pts) > 1 and (pts[0].pose != pts[-1].pose).any():
+            v = math.inf  # a loop that jumps back
+        out[o.id] = v
+    return out
 
 
 def _finite_closest(msg: Closest) -> bool:
@@ -220,6 +247,9 @@ class Decider:
         self.max_age_ns = int(round(age * _NS))
         v0 = self.restart_value if start_value is None else min(max(float(start_value), 0.0), 1.0)
         self._robots = {r.id: _Robot(r.id, r.brake_decel, r.brake_jerk, v0, d_max=self.spec.d_max) for r in cell.robots}
+        self.period_ns = int(round(self.period_s * _NS))
+        self.late_ns = int(round(LATE_CYCLES * self.period_s * _NS))
+        self.obstacle_speed = max(obstacle_speeds(cell).values(), default=0.0)
         self.start_ns = start_ns
         self._resumes: deque[tuple[str, str, int]] = deque(maxlen=_RESUME_MEMORY)
         # robots that share space yield before they meet (see coordination.py); one robot has no one to wait for
@@ -250,6 +280,8 @@ class Decider:
         if not msg.complete or not _finite_closest(msg):
             # Its stamp may be a placeholder (0 when the joints are missing): dt keeps the last good one.
             r.data_ok = False
+            if not msg.complete and _finite_closest(msg) and self._bounded(r, now_ns):
+                return [self._late(r, "incomplete", now_ns)]
             if math.isfinite(msg.distance):
                 r.distance = max(float(msg.distance), 0.0)
             return [self._fault(r, "incomplete", now_ns)]
@@ -263,6 +295,7 @@ class Decider:
             r.distance = max(float(msg.distance), 0.0)
             return [self._fault(r, "stale", now_ns)]
         r.data_ok = True
+        r.good, r.good_ns = msg, now_ns
         # Two pairs decide: the closest to anything else, and the closest of the robot's own links
         # (self-collision, with its own smaller zone). Each gives a hold test and a zone factor; the
         # pair nearer its own d_min (relative to its zone) is the one acted on and reported.
@@ -355,12 +388,17 @@ class Decider:
         return [self._emit(r, zone, now_ns)]
 
     def tick(self, now_ns: int) -> list[Override]:
-        """Deadline checks at decider time now_ns: a HOLD "deadline" for every robot silent for longer than the deadline, repeated once per deadline."""
+        """Deadline checks at decider time now_ns: a HOLD "deadline" for every robot silent for longer than the deadline,
+        repeated once per deadline; before that, a robot silent for LATE_CYCLES cycles is decided on the motion
+        bound ("late", once a cycle, see late_bound)."""
         self._begin(now_ns)
         out = []
         for r in self._robots.values():
             since = r.arrival_ns if r.arrival_ns is not None else self.start_ns
             if now_ns - since <= self.deadline_ns:
+                if (now_ns - since > self.late_ns and self._bounded(r, now_ns)
+                        and (r.last_out_ns is None or now_ns - r.last_out_ns >= self.period_ns)):
+                    out.append(self._late(r, "late", now_ns))
                 continue
             if r.overdue and r.last_out_ns is not None and now_ns - r.last_out_ns < self.deadline_ns:
                 continue
@@ -393,6 +431,39 @@ class Decider:
             return []
         self._resumes.append(ident)
         return self.resume(msg.robot, now_ns)
+
+    def late_bound(self, robot: str, now_ns: int) -> tuple[float, float | None]:
+        """Proven lower bounds at decider time now_ns on the robot's distance to everything else and to its own links,
+        from its newest good Closest and how far anything can have moved since: (distance, self distance or None).
+
+        Since that Closest's stamp t0 (``tau`` = now - t0 on the clock shared with the controller; with no shared
+        clock, now - its arrival plus one cycle) the robot's bodies moved at most (v + a*tau)*tau, with v its
+        ``max_speed`` then and a the policy's ``late_accel`` (the fastest a robot's points speed up); each other
+        robot at most (v' + a'*span)*tau with v' from its own newest good Closest and span the time from that one's
+        stamp to the farther end of [t0, now]; a dynamic obstacle at its scripted peak speed. Unknown speeds give
+        -inf. Own links close at most twice the robot's own motion.
+        """
+        r = self._robot(robot)
+        g = r.good
+        if g is None or g.max_speed is None:
+            return -math.inf, None
+        tau = self._since(r, now_ns)
+        a = self.spec.late_accel
+        own = (g.max_speed + a * tau) * tau
+        other = self.obstacle_speed * tau
+        for o in self._robots.values():
+            if o is r:
+                continue
+            if o.good is None or o.good.max_speed is None:
+                return -math.inf, None
+            span = max(self._since(o, now_ns), abs(tau - self._since(o, now_ns)))
+            other = max(other, (o.good.max_speed + a * span) * tau)
+        d = g.distance - own - other
+        if g.self_pair is not None:
+            s = g.self_pair.distance - 2.0 * own
+        else:  # every own pair was beyond the self horizon (or self-collision is off for the robot)
+            s = self_horizon(self.spec) - 2.0 * own if self.cell.robot(robot).self_check else None
+        return d, s
 
     def self_zone(self, robot: str, closing: float) -> float:
         """Upper bound of the self-collision zone for a pair of the robot's own links closing at ``closing`` m/s.
@@ -468,6 +539,43 @@ class Decider:
     def _begin(self, now_ns: int) -> None:
         if self.start_ns is None:
             self.start_ns = now_ns
+
+    def _since(self, r: _Robot, now_ns: int) -> float:
+        """Seconds from the stamp of the robot's newest good Closest to now_ns (with no shared clock: from its arrival, plus one cycle)."""
+        if self.max_age_ns:
+            return max(now_ns - r.good.stamp_ns, 0) / _NS
+        return (max(now_ns - r.good_ns, 0) + self.period_ns) / _NS
+
+    def _bounded(self, r: _Robot, now_ns: int) -> bool:
+        """Whether a robot's missing or incomplete data may be decided on the motion bound: it is moving freely (not
+        held) and its newest good data is younger than the deadline."""
+        return r.hold_kind is None and r.good is not None and now_ns - r.good_ns <= self.deadline_ns
+
+    def _late(self, r: _Robot, reason: str, now_ns: int) -> Override:
+        """Decide on late_bound: HOLD when it reaches d_min (or self_d_min), else eq. (1) as if approaching. The
+        override never rises on it."""
+        g = r.good
+        d, s = self.late_bound(r.id, now_ns)
+        d_min, d_max = self.spec.d_min, self.d_max_for(g, now_ns)
+        r.distance, r.d_min, r.d_max, r.approaching, r.cause = max(d, 0.0), d_min, float(d_max), True, g.other
+        hold = d <= d_min
+        ratio = zone_ratio(d, d_min, d_max) if d < d_max else 1.0
+        if s is not None:
+            s_min = self.spec.self_d_min
+            s_max = self.self_zone(r.id, max(g.self_pair.approach_speed, 0.0) if g.self_pair is not None else 0.0)
+            if s <= s_min and not hold:
+                hold = True
+                r.distance, r.d_min, r.d_max = max(s, 0.0), s_min, float(s_max)
+                r.cause = g.self_pair.other if g.self_pair is not None else f"{r.id}:self"
+            elif s < s_max:
+                ratio = min(ratio, zone_ratio(s, s_min, s_max))
+        if hold:
+            return self._fault(r, reason, now_ns)
+        if ratio < 1.0:
+            dt = (now_ns - r.last_out_ns) / _NS if r.last_out_ns is not None else self.period_s
+            r.value = min(r.value, self._reduce(r.value, ratio, max(dt, 0.0), None))
+        r.warning_ratio = None
+        return self._emit(r, reason, now_ns)
 
     def _fault(self, r: _Robot, reason: str, now_ns: int) -> Override:
         r.warning_ratio = None

@@ -10,7 +10,7 @@ import numpy as np
 from protocol.messages import Closest, ControllerCommand, JointState, Override, SimTruth
 from services.common.cell import Cell, quat_matrix
 from services.common.program import trajectory
-from services.decider.core import explain
+from services.decider.core import TICK_REASONS, explain
 
 
 @dataclass
@@ -101,14 +101,15 @@ class RunLog:
         if r is None:
             return
         got = self.received.get(m.cycle)
-        if arrival_ns is not None and got is not None and m.reason not in ("deadline", "command"):
+        if arrival_ns is not None and got is not None and m.reason not in TICK_REASONS + ("command",):
             self.latencies_ns.append(arrival_ns - got)
         if m.hold and not r.hold:
             r.holds += 1
+            # a "late" hold is the motion bound reaching d_min: something may be near
             if m.reason in ("incomplete", "stale", "deadline") and r.clear:
                 r.nuisance_holds += 1
-        if m.reason not in ("incomplete", "stale", "deadline", "command"):
-            r.clear = m.distance > m.d_max
+        if m.reason != "command" and not (m.hold and m.reason in ("incomplete", "stale", "deadline", "late")):
+            r.clear = m.distance > m.d_max  # decisions on data and on the motion bound
         if m.hold and r.cost.run_ns is not None and r.cost.done_ns is None:
             why = explain(m.reason, m.cause, m.hold)
             r.holds_why[why] = r.holds_why.get(why, 0) + 1

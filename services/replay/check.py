@@ -240,7 +240,7 @@ def _same_closest(topic: str, want: Closest, got: Closest) -> None:
 
 
 def _check_decider(cell, msgs, res: CheckResult) -> None:
-    from services.decider.core import Decider
+    from services.decider.core import TICK_REASONS, Decider
 
     overrides = [(t, topic, m) for t, k, topic, m in msgs if k.kind == "override"]
     decided = [(t, topic, m) for t, topic, m in overrides if m.policy != "off"]
@@ -259,7 +259,7 @@ def _check_decider(cell, msgs, res: CheckResult) -> None:
         if m.policy == "off":
             continue
         now = m.stamp_ns
-        if m.reason == "deadline":
+        if m.reason in TICK_REASONS:
             out = pending_tick.pop(now, None)
             if out is None:
                 out = dec.tick(now)

@@ -43,7 +43,7 @@ ROOT = Path(__file__).resolve().parent.parent.parent
 CELLS = ROOT / "cells"
 PARTS = ("engine", "latency", "loop", "recorder", "scaling")
 TOL = 1e-9
-LOAD_REASONS = ("incomplete", "stale", "deadline")  # an Override holding for one of these: data came late or not at all
+LOAD_REASONS = ("incomplete", "stale", "deadline", "late")  # an Override holding for one of these: data came late or not at all
 
 
 def add_arguments(p) -> None:

@@ -239,6 +239,7 @@ class Worker:
             positions=tuple(own.positions),
             exact=res.exact,
             gap=res.gap,
+            max_speed=self.scene.models[self.robot].speed_bound(self.scene.robot_poses(self.robot), used[self.robot].velocities),
         )
 
     def _self_pair(self, js: JointState, found) -> SelfPair | None:
