@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from numbers import Real
-from typing import Union
+from typing import ClassVar, Union
 
 from protocol.errors import ProtocolError
 
@@ -74,8 +74,6 @@ BUSY = "BUSY"
 INTERNAL = "INTERNAL"
 CODES = frozenset({BADLINE, TOOLONG, UNKNOWN_ROBOT, RANGE, BUSY, INTERNAL})
 
-REQUEST_VERBS = frozenset({"JPOS?", "OVR", "HOLD", "RESUME", "DIST", "PING"})
-ACK_VERBS = frozenset({"OVR", "HOLD", "RESUME", "DIST", "PING"})
 
 _ID_CHARS = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_.-"
 _NUM_CHARS = "0123456789.eE+-"
@@ -107,6 +105,7 @@ class AsciiError(ProtocolError):
 class JointRequest:
     """``JPOS? <seq>``: ask for the joint state of all robots."""
 
+    VERB: ClassVar[str] = "JPOS?"
     seq: int
 
 
@@ -114,6 +113,7 @@ class JointRequest:
 class OverrideCommand:
     """``OVR <seq> <robot> <percent>``: set a robot's speed override."""
 
+    VERB: ClassVar[str] = "OVR"
     seq: int
     robot: str
     percent: float
@@ -123,6 +123,7 @@ class OverrideCommand:
 class HoldCommand:
     """``HOLD <seq> <robot>``: stop a robot on its path."""
 
+    VERB: ClassVar[str] = "HOLD"
     seq: int
     robot: str
 
@@ -131,6 +132,7 @@ class HoldCommand:
 class ResumeCommand:
     """``RESUME <seq> <robot>``: continue a held robot."""
 
+    VERB: ClassVar[str] = "RESUME"
     seq: int
     robot: str
 
@@ -139,6 +141,7 @@ class ResumeCommand:
 class DistanceNotice:
     """``DIST ...``: minimum distance (m) to a robot, its nearest link and that link's speed (m/s)."""
 
+    VERB: ClassVar[str] = "DIST"
     seq: int
     robot: str
     distance: float
@@ -150,6 +153,7 @@ class DistanceNotice:
 class Ping:
     """``PING <seq>``: liveness check."""
 
+    VERB: ClassVar[str] = "PING"
     seq: int
 
 
@@ -168,6 +172,7 @@ class RobotJoints:
 class JointReply:
     """``JPOS <seq> <time_ns> <n> <block>...``: joint state of all robots."""
 
+    VERB: ClassVar[str] = "JPOS"
     seq: int
     time_ns: int
     robots: tuple[RobotJoints, ...]
@@ -177,6 +182,7 @@ class JointReply:
 class Ack:
     """``ACK <seq> <verb>[ <detail>]``: a command was accepted."""
 
+    VERB: ClassVar[str] = "ACK"
     seq: int
     verb: str
     detail: str | None = None
@@ -186,6 +192,7 @@ class Ack:
 class ErrorReply:
     """``ERR <seq|-> <code> <message>``: a line was refused; seq is None when unreadable."""
 
+    VERB: ClassVar[str] = "ERR"
     seq: int | None
     code: str
     message: str
@@ -193,6 +200,11 @@ class ErrorReply:
 
 Request = Union[JointRequest, OverrideCommand, HoldCommand, ResumeCommand, DistanceNotice, Ping]
 Reply = Union[JointReply, Ack, ErrorReply]
+
+# Each message's verb is its class's VERB; these sets are derived from them.
+REQUEST_TYPES: tuple[type, ...] = (JointRequest, OverrideCommand, HoldCommand, ResumeCommand, DistanceNotice, Ping)
+REQUEST_VERBS = frozenset(cls.VERB for cls in REQUEST_TYPES)
+ACK_VERBS = REQUEST_VERBS - {JointRequest.VERB}  # JPOS? is answered by JPOS
 
 
 # --- shared helpers -----------------------------------------------------------
@@ -404,13 +416,15 @@ def _p_ping(t: list[str]) -> Request:
 
 
 _REQUEST_PARSERS = {
-    "JPOS?": _p_jpos_req,
-    "OVR": _p_ovr,
-    "HOLD": _p_hold,
-    "RESUME": _p_resume,
-    "DIST": _p_dist,
-    "PING": _p_ping,
+    JointRequest.VERB: _p_jpos_req,
+    OverrideCommand.VERB: _p_ovr,
+    HoldCommand.VERB: _p_hold,
+    ResumeCommand.VERB: _p_resume,
+    DistanceNotice.VERB: _p_dist,
+    Ping.VERB: _p_ping,
 }
+_EXPECTED_REQUESTS = ", ".join(cls.VERB for cls in REQUEST_TYPES[:-1]) + " or " + REQUEST_TYPES[-1].VERB
+_EXPECTED_ACKS = ", ".join(sorted(ACK_VERBS))
 
 
 def parse_request(line: bytes | str) -> Request:
@@ -419,9 +433,7 @@ def parse_request(line: bytes | str) -> Request:
         toks = _tokens(_check_frame(line))
         parser = _REQUEST_PARSERS.get(toks[0])
         if parser is None:
-            raise AsciiError(
-                f"unknown request verb {_q(toks[0])} (expected JPOS?, OVR, HOLD, RESUME, DIST or PING)"
-            )
+            raise AsciiError(f"unknown request verb {_q(toks[0])} (expected {_EXPECTED_REQUESTS})")
         return parser(toks)
     except AsciiError as e:
         e.seq = _salvage_seq(line, complete=True)
@@ -477,7 +489,7 @@ def _p_ack(t: list[str]) -> Reply:
     seq = _uint(t[1], "ACK <seq>")
     verb = t[2]
     if verb not in ACK_VERBS:
-        raise AsciiError(f"ACK <verb>: expected one of DIST, HOLD, OVR, PING, RESUME, got {_q(verb)}")
+        raise AsciiError(f"ACK <verb>: expected one of {_EXPECTED_ACKS}, got {_q(verb)}")
     return Ack(seq, verb, t[3] if len(t) == 4 else None)
 
 
@@ -502,19 +514,22 @@ def _p_err(s: str) -> Reply:
     return ErrorReply(seq, code, msg)
 
 
+_ERR_HEAD = ErrorReply.VERB + " "
+
+
 def parse_reply(line: bytes | str) -> Reply:
     """Parse one reply line (newline optional); raise AsciiError on anything invalid."""
     try:
         s = _check_frame(line)
-        if s[:4] == "ERR " or s == "ERR":
+        if s[:4] == _ERR_HEAD or s == ErrorReply.VERB:
             return _p_err(s)
         t = _tokens(s)
         verb = t[0]
-        if verb == "JPOS":
+        if verb == JointReply.VERB:
             return _p_jpos(t)
-        if verb == "ACK":
+        if verb == Ack.VERB:
             return _p_ack(t)
-        raise AsciiError(f"unknown reply verb {_q(verb)} (expected JPOS, ACK or ERR)")
+        raise AsciiError(f"unknown reply verb {_q(verb)} (expected {JointReply.VERB}, {Ack.VERB} or {ErrorReply.VERB})")
     except AsciiError as e:
         e.seq = _salvage_seq(line, complete=True)
         raise
@@ -570,28 +585,18 @@ def _finish(text: str) -> bytes:
 
 def encode_request(msg: Request) -> bytes:
     """Encode a request as one ASCII line ending in "\\n"; raise AsciiError if invalid."""
-    if isinstance(msg, JointRequest):
-        text = "JPOS? " + _e_uint(msg.seq, "JPOS? seq")
-    elif isinstance(msg, OverrideCommand):
-        text = (
-            f"OVR {_e_uint(msg.seq, 'OVR seq')} {_e_id(msg.robot, 'OVR robot')} "
-            f"{_e_num(msg.percent, 'OVR percent', 0.0, 100.0)}"
-        )
-    elif isinstance(msg, HoldCommand):
-        text = f"HOLD {_e_uint(msg.seq, 'HOLD seq')} {_e_id(msg.robot, 'HOLD robot')}"
-    elif isinstance(msg, ResumeCommand):
-        text = f"RESUME {_e_uint(msg.seq, 'RESUME seq')} {_e_id(msg.robot, 'RESUME robot')}"
-    elif isinstance(msg, DistanceNotice):
-        text = (
-            f"DIST {_e_uint(msg.seq, 'DIST seq')} {_e_id(msg.robot, 'DIST robot')} "
-            f"{_e_num(msg.distance, 'DIST distance', 0.0)} {_e_id(msg.link, 'DIST link')} "
-            f"{_e_num(msg.speed, 'DIST speed', 0.0)}"
-        )
-    elif isinstance(msg, Ping):
-        text = "PING " + _e_uint(msg.seq, "PING seq")
-    else:
+    if not isinstance(msg, REQUEST_TYPES):
         raise AsciiError(f"not a request message: {type(msg).__name__}")
-    return _finish(text)
+    v = msg.VERB
+    args = [_e_uint(msg.seq, f"{v} seq")]
+    if isinstance(msg, OverrideCommand):
+        args += [_e_id(msg.robot, f"{v} robot"), _e_num(msg.percent, f"{v} percent", 0.0, 100.0)]
+    elif isinstance(msg, (HoldCommand, ResumeCommand)):
+        args.append(_e_id(msg.robot, f"{v} robot"))
+    elif isinstance(msg, DistanceNotice):
+        args += [_e_id(msg.robot, f"{v} robot"), _e_num(msg.distance, f"{v} distance", 0.0), _e_id(msg.link, f"{v} link"),
+                 _e_num(msg.speed, f"{v} speed", 0.0)]
+    return _finish(" ".join([v, *args]))
 
 
 def _e_block(r: object, i: int) -> str:
@@ -635,19 +640,19 @@ def encode_reply(msg: Reply) -> bytes:
         if len(set(ids)) != len(ids):
             dup = next(x for x in ids if ids.count(x) > 1)
             raise AsciiError(f"JPOS: robot {_q(dup)} appears more than once")
-        head = f"JPOS {_e_uint(msg.seq, 'JPOS seq')} {_e_uint(msg.time_ns, 'JPOS time_ns')} {len(blocks)}"
+        head = f"{msg.VERB} {_e_uint(msg.seq, 'JPOS seq')} {_e_uint(msg.time_ns, 'JPOS time_ns')} {len(blocks)}"
         text = " ".join([head, *blocks])
     elif isinstance(msg, Ack):
         if not (isinstance(msg.verb, str) and msg.verb in ACK_VERBS):
-            raise AsciiError(f"ACK verb: expected one of DIST, HOLD, OVR, PING, RESUME, got {_q(msg.verb)}")
-        text = f"ACK {_e_uint(msg.seq, 'ACK seq')} {msg.verb}"
+            raise AsciiError(f"ACK verb: expected one of {_EXPECTED_ACKS}, got {_q(msg.verb)}")
+        text = f"{msg.VERB} {_e_uint(msg.seq, 'ACK seq')} {msg.verb}"
         if msg.detail is not None:
             text += " " + _e_text(msg.detail, "ACK detail", spaces=False)
     elif isinstance(msg, ErrorReply):
         seq = "-" if msg.seq is None else _e_uint(msg.seq, "ERR seq")
         if not (isinstance(msg.code, str) and msg.code in CODES):
             raise AsciiError(f"ERR code: expected one of {', '.join(sorted(CODES))}, got {_q(msg.code)}")
-        text = f"ERR {seq} {msg.code} {_e_text(msg.message, 'ERR message', spaces=True)}"
+        text = f"{msg.VERB} {seq} {msg.code} {_e_text(msg.message, 'ERR message', spaces=True)}"
     else:
         raise AsciiError(f"not a reply message: {type(msg).__name__}")
     return _finish(text)
@@ -745,6 +750,7 @@ __all__ = [
     "BUSY",
     "INTERNAL",
     "CODES",
+    "REQUEST_TYPES",
     "REQUEST_VERBS",
     "ACK_VERBS",
     "AsciiError",

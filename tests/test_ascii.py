@@ -1,5 +1,6 @@
 """Tests for the controller ASCII line protocol."""
 
+import dataclasses
 import math
 import string
 
@@ -149,6 +150,22 @@ def test_examples():
     assert parse_request("OVR 1 r +5.").percent == 5.0
     assert parse_request("OVR 1 r 1E1").percent == 10.0
     assert parse_reply("ERR 3 BUSY try  again later") == ErrorReply(3, "BUSY", "try  again later")
+
+
+def test_each_verb_is_its_class_attribute():
+    """The verb of a line is the VERB of its message class: parsing, encoding, ACK checks and the gateway use it."""
+    samples = (JointRequest(1), OverrideCommand(1, "r", 5.0), HoldCommand(1, "r"), ResumeCommand(1, "r"),
+               DistanceNotice(1, "r", 0.5, "l", 0.1), Ping(1))
+    assert A.REQUEST_TYPES == REQUEST_TYPES == tuple(type(m) for m in samples)
+    assert A.REQUEST_VERBS == {c.VERB for c in REQUEST_TYPES} == {"JPOS?", "OVR", "HOLD", "RESUME", "DIST", "PING"}
+    assert ACK_VERBS == A.REQUEST_VERBS - {"JPOS?"}
+    for m in samples:
+        line = encode_request(m)
+        assert line.split(b" ")[0].decode() == type(m).VERB and type(parse_request(line)) is type(m)
+    for m in (JointReply(1, 2, ()), Ack(1, "PING"), ErrorReply(1, BADLINE, "no")):
+        line = encode_reply(m)
+        assert line.split(b" ")[0].decode() == type(m).VERB and type(parse_reply(line)) is type(m)
+    assert [f.name for f in dataclasses.fields(Ack)] == ["seq", "verb", "detail"]  # VERB is no field
 
 
 def test_max_joints():

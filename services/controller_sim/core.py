@@ -217,23 +217,23 @@ class ControllerSim:
         if isinstance(req, A.JointRequest):
             return self.joint_reply(req.seq)
         if isinstance(req, A.Ping):
-            return A.Ack(req.seq, "PING")
+            return A.Ack(req.seq, req.VERB)
         r = self.robots.get(req.robot)
         if r is None:
             return A.ErrorReply(req.seq, A.UNKNOWN_ROBOT, f"no robot {req.robot!r} in cell {self.cell.name}")
         if isinstance(req, A.OverrideCommand):
             r.target = req.percent / 100.0
-            return A.Ack(req.seq, "OVR", _fmt_percent(req.percent))
+            return A.Ack(req.seq, req.VERB, _fmt_percent(req.percent))
         if isinstance(req, A.HoldCommand):
             if not r.done:
                 r.hold = True
-            return A.Ack(req.seq, "HOLD", r.state)
+            return A.Ack(req.seq, req.VERB, r.state)
         if isinstance(req, A.ResumeCommand):
             r.hold = False
-            return A.Ack(req.seq, "RESUME", r.state)
+            return A.Ack(req.seq, req.VERB, r.state)
         if isinstance(req, A.DistanceNotice):
             r.distance = req
-            return A.Ack(req.seq, "DIST")
+            return A.Ack(req.seq, req.VERB)
         return A.ErrorReply(req.seq, A.INTERNAL, f"unhandled request {type(req).__name__}")
 
     def joint_reply(self, seq: int) -> A.JointReply:

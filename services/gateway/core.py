@@ -40,7 +40,7 @@ class Command:
 @dataclass
 class _Pending:
     seq: int
-    verb: str  # the request verb, e.g. "JPOS?" or "OVR"
+    verb: str  # the request's VERB, e.g. "JPOS?" or "OVR"
     sent_ns: int
     command: Command | None = None
 
@@ -152,7 +152,7 @@ class Gateway:
     @property
     def polling(self) -> bool:
         """A JPOS? is waiting for its answer."""
-        return any(p.verb == "JPOS?" for p in self.pending)
+        return any(p.verb == A.JointRequest.VERB for p in self.pending)
 
     def poll(self, now_ns: int) -> A.JointRequest | None:
         """The JPOS? request for this cycle, or None while the previous poll is still unanswered."""
@@ -162,7 +162,7 @@ class Gateway:
             self.skipped_polls += 1
             return None
         req = A.JointRequest(self._next_seq())
-        self.pending.append(_Pending(req.seq, "JPOS?", now_ns))
+        self.pending.append(_Pending(req.seq, req.VERB, now_ns))
         self.polls += 1
         return req
 
@@ -180,7 +180,7 @@ class Gateway:
         if reply.seq is not None and reply.seq != head.seq:
             return LineResult(fault=f"reply with seq {reply.seq} while waiting for {head.seq}")
         self.pending.popleft()
-        if head.verb == "JPOS?":
+        if head.verb == A.JointRequest.VERB:
             self.poll_rtts.append(now_ns - head.sent_ns)
             if isinstance(reply, A.JointReply):
                 return self._joints(reply, now_ns)
@@ -355,7 +355,7 @@ class Gateway:
         for q in reqs:
             q = replace(q, seq=self._next_seq())
             out.append(q)
-            self.pending.append(_Pending(q.seq, _verb(q), now_ns, c))
+            self.pending.append(_Pending(q.seq, q.VERB, now_ns, c))
         c.requests = tuple(out)
         c.waiting = len(out)
         if hold:
@@ -402,16 +402,3 @@ class Gateway:
         self.seq += 1
         return self.seq
 
-
-_VERBS = {
-    A.JointRequest: "JPOS?",
-    A.OverrideCommand: "OVR",
-    A.HoldCommand: "HOLD",
-    A.ResumeCommand: "RESUME",
-    A.DistanceNotice: "DIST",
-    A.Ping: "PING",
-}
-
-
-def _verb(req: A.Request) -> str:
-    return _VERBS[type(req)]
