@@ -15,8 +15,9 @@ from protocol.keys import cell_description
 BUNDLE_VERSION = 1
 
 
-def cell_files(cell: Cell) -> dict[str, str]:
-    """Files the cell names that do not come from an installed package: {path as written in the YAML: absolute path}."""
+def bundled_files(cell: Cell) -> dict[str, str]:
+    """Files a bundle carries: those the cell names that do not come from an installed package, {path as written in the
+    YAML: absolute path}."""
     import yaml
 
     doc = yaml.safe_load(cell.source)
@@ -41,7 +42,7 @@ def cell_files(cell: Cell) -> dict[str, str]:
 
 def bundle(cell: Cell) -> bytes:
     files = {}
-    for written, path in cell_files(cell).items():
+    for written, path in bundled_files(cell).items():
         data = Path(path).read_bytes()
         files[written] = {"sha256": hashlib.sha256(data).hexdigest(), "data": base64.b64encode(data).decode()}
     return json.dumps({"bundle_version": BUNDLE_VERSION, "cell": cell.name, "path": cell.path, "yaml": cell.source, "files": files}).encode()
