@@ -32,6 +32,22 @@ def joints(cell: str, robot: str) -> str:
     return f"{prefix(cell)}/robot/{check_id('robot', robot)}/joints"
 
 
+def shard_name(k: int, n: int) -> str:
+    """The <shard> chunk of a distance key: shard k (0-based) of a robot's links split n ways, e.g. "0of2"."""
+    if not 0 <= k < n:
+        raise ProtocolError(f"invalid shard {k} of {n}: expected 0 <= k < n")
+    return f"{k}of{n}"
+
+
+def parse_shard_name(shard: str) -> tuple[int, int]:
+    """Inverse of shard_name: "1of2" -> (1, 2); anything else raises ProtocolError naming it."""
+    k, sep, n = shard.partition("of") if isinstance(shard, str) and shard.isascii() else ("", "", "")
+    # shard_name's own form only: no sign, no leading zeros, k below n
+    if sep and k.isdigit() and n.isdigit() and 0 <= int(k) < int(n) and shard == f"{int(k)}of{int(n)}":
+        return int(k), int(n)
+    raise ProtocolError(f"invalid shard {shard!r}: expected \"<k>of<n>\" with 0 <= k < n")
+
+
 def distance(cell: str, robot: str, shard: str) -> str:
     return f"{prefix(cell)}/robot/{check_id('robot', robot)}/distance/{check_id('shard', shard)}"
 

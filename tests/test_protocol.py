@@ -81,6 +81,19 @@ def test_unmatched_keys_are_errors_naming_the_key(bad):
     assert repr(bad) in str(ei.value)
 
 
+def test_shard_names_are_built_and_parsed_by_keys():
+    assert [keys.shard_name(k, 3) for k in range(3)] == ["0of3", "1of3", "2of3"]
+    for k, n in ((0, 1), (1, 2), (11, 12)):
+        assert keys.parse_shard_name(keys.shard_name(k, n)) == (k, n)
+    assert keys.parse(keys.distance("c", "r", keys.shard_name(1, 2))).shard == "1of2"
+    for bad in ["", "0", "of", "1of", "of2", "2of2", "3of2", "01of2", "1of02", "-1of2", "+1of2", "1 of 2", "1of2x", "１of2"]:
+        with pytest.raises(ProtocolError, match="invalid shard"):
+            keys.parse_shard_name(bad)
+    for k, n in ((2, 2), (-1, 2), (0, 0)):
+        with pytest.raises(ProtocolError, match="invalid shard"):
+            keys.shard_name(k, n)
+
+
 def test_builders_reject_bad_ids():
     for bad in ["", "a/b", "a*", "x" * 65, "a b", "**"]:
         with pytest.raises(ProtocolError, match="invalid robot id"):

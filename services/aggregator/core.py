@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
+from protocol.keys import shard_name
 from protocol.messages import Closest, DistanceReport, SelfPair
 from services.common.cell import Cell
 from services.common.cycles import AheadGuard
-from services.worker.core import shard_name
 
 ZERO = (0.0, 0.0, 0.0)
 

@@ -12,6 +12,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from protocol.keys import shard_name
 from services.common.zenoh_io import DEFAULT_ENDPOINT
 
 DEFAULT_CELL = Path(__file__).resolve().parent.parent.parent / "cells" / "two_arm.yaml"
@@ -190,7 +191,7 @@ def _run(cell, args, logdir: Path, out) -> dict:
         cpus = worker_cpus(len(shards), os.sched_getaffinity(0)) if args.pin_workers else [None] * len(shards)
         for (rid, k, n), cpu in zip(shards, cpus):
             pin = [] if cpu is None else ["--cpus", str(cpu)]
-            group.append(start(f"worker-{rid}-{k}of{n}", ["worker", cellfile, "--robot", rid, "--shard", f"{k}/{n}", *pin, *z], "ready"))
+            group.append(start(f"worker-{rid}-{shard_name(k, n)}", ["worker", cellfile, "--robot", rid, "--shard", f"{k}/{n}", *pin, *z], "ready"))
         group.append(start("aggregator", ["aggregator", cellfile, *z], "aggregator ready"))
         dec = ["decider", cellfile, "--policy", policy if avoidance else "off", *z]
         if args.law:

@@ -98,10 +98,9 @@ def _check_workers(cell, msgs, res: CheckResult) -> None:
     for _, k, topic, rep in msgs:
         if k.kind != "distance":
             continue
-        kk, _, nn = rep.shard.partition("of")
         w = workers.get((rep.robot, rep.shard))
         if w is None:
-            w = workers[(rep.robot, rep.shard)] = Worker(cell, rep.robot, (int(kk), int(nn)), scene=scene)
+            w = workers[(rep.robot, rep.shard)] = Worker(cell, rep.robot, keys.parse_shard_name(rep.shard), scene=scene)
         js = {r: joints.get((r, c)) for r, c in rep.inputs.items()}
         ps = {o: poses.get((o, st)) for o, st in rep.poses.items()}
         if rep.robot not in js or any(v is None for v in js.values()) or any(v is None for v in ps.values()):

@@ -6,15 +6,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol.keys import shard_name
 from protocol.messages import DistanceReport, JointState, LinkDistance, ObstaclePose, SelfPair
 from services.common.cell import Cell, quat_matrix, query_budget_ns, shard_links
 from services.common.cycles import AheadGuard
 from services.common.engine import Budget, Scene
-
-
-def shard_name(k: int, n: int) -> str:
-    """The shard chunk of the distance key: shard k (0-based) of n, e.g. "0of2"."""
-    return f"{k}of{n}"
 
 
 def parse_shard(text: str) -> tuple[int, int]:
