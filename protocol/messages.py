@@ -287,17 +287,21 @@ def decode(payload: bytes | bytearray | memoryview | str, cls: type[Message]) ->
     try:
         msg = decoder.decode(payload)
     except msgspec.ValidationError as exc:
-        version = _probe_version(payload)
-        if version is not None and version != SCHEMA_VERSION:
-            raise ProtocolError(f"{cls.__name__}: unknown schema_version {version} (this build speaks {SCHEMA_VERSION})") from None
+        # a message of another version fails on its fields: say so rather than name the first field
+        check_version(cls, _probe_version(payload))
         raise ProtocolError(f"{cls.__name__}: {exc}") from None
     except msgspec.DecodeError as exc:
         raise ProtocolError(f"{cls.__name__}: payload is not valid JSON ({exc})") from None
-    if msg.schema_version != SCHEMA_VERSION:
-        raise ProtocolError(f"{cls.__name__}: unknown schema_version {msg.schema_version} (this build speaks {SCHEMA_VERSION})")
+    check_version(cls, msg.schema_version)
     # msgspec rejects NaN/Infinity tokens but accepts huge literals like 1e999 as inf.
     _finite(msg, cls.__name__)
     return msg
+
+
+def check_version(cls: type[Message], version: int | None) -> None:
+    """Raise the ProtocolError for a ``cls`` message of another schema_version; None (not known) passes."""
+    if version is not None and version != SCHEMA_VERSION:
+        raise ProtocolError(f"{cls.__name__}: unknown schema_version {version} (this build speaks {SCHEMA_VERSION})")
 
 
 def _probe_version(payload: bytes) -> int | None:

@@ -22,6 +22,7 @@ from protocol.messages import (
     ObstaclePose,
     Override,
     SimTruth,
+    check_version,
     decode,
     encode,
     json_schema,
@@ -148,6 +149,17 @@ def test_codec_rejections(msg):
         assert cls.__name__ in str(ei.value), name
     with pytest.raises(ProtocolError, match="unknown schema_version 99"):
         decode(cases["unknown version"], cls)
+    # another version whose fields also differ is named by its version, not by the first field that fails
+    older = json.dumps({k: v for k, v in good.items() if k != "cell"} | {"schema_version": SCHEMA_VERSION - 1}).encode()
+    with pytest.raises(ProtocolError, match=f"unknown schema_version {SCHEMA_VERSION - 1} \\(this build speaks {SCHEMA_VERSION}\\)"):
+        decode(older, cls)
+
+
+def test_the_version_check_is_one_function():
+    check_version(Override, SCHEMA_VERSION)
+    check_version(Override, None)  # not known: the field checks speak
+    with pytest.raises(ProtocolError, match=f"Override: unknown schema_version {SCHEMA_VERSION + 1} \\(this build speaks"):
+        check_version(Override, SCHEMA_VERSION + 1)
 
 
 def test_out_of_range_values_rejected():
