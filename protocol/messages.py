@@ -29,6 +29,13 @@ ENCODING = "json"
 # anything bigger is refused before any parsing.
 MAX_PAYLOAD = 64 * 1024
 
+# The names an Override's policy and law carry: the cell file's policy.kind and policy.law, the decider and the
+# command line take these and no others.
+POLICIES = ("constant", "adaptive", "adaptive_paper")  # warning zone (1), (2) braking distance, (2) as printed
+POLICY_OFF = "off"  # no avoidance, only measuring: every cycle's joints answered with 100 % (a run mode, not a cell's)
+LAWS = ("rate_independent", "paper", "linear")
+LAW_OFF = "none"  # the law of a policy-off Override
+
 Vec3 = Annotated[tuple[float, float, float], msgspec.Meta(description="x, y, z in the cell frame, SI units")]
 Quat = Annotated[tuple[float, float, float, float], msgspec.Meta(description="unit quaternion x, y, z, w")]
 Ns = Annotated[int, msgspec.Meta(ge=0, description="integer nanoseconds")]
@@ -150,8 +157,8 @@ class Override(Message, frozen=True, kw_only=True):
     stamp_ns: Annotated[Ns, _doc("the decider's clock when it decided, ns since the Unix epoch")]
     value: Annotated[Fraction, _doc("speed override 0..1 (0 with hold)")]
     hold: Annotated[bool, _doc("the robot must stand (value 0)")]
-    policy: Annotated[str, _doc("constant | adaptive | adaptive_paper | off")]
-    law: Annotated[str, _doc("rate_independent | paper | linear")]
+    policy: Annotated[str, _doc(" | ".join((*POLICIES, POLICY_OFF)))]
+    law: Annotated[str, _doc(" | ".join(LAWS))]
     distance: Annotated[Distance, _doc("m, the distance decided on")]
     d_min: Annotated[Distance, _doc("m, HOLD at or under it")]
     d_max: Annotated[Distance, _doc("m, the zone's outer edge used: slowing starts under it")]

@@ -120,6 +120,38 @@ def test_missing_required_and_bad_values(tmp_path):
     expect_error(tmp_path, d, "robots[0].base.xyz[2]", "not a finite number")
 
 
+def test_policy_kind_and_law_take_the_names_the_decider_and_the_command_line_take(tmp_path):
+    """One list of names (protocol.messages): every policy `cellguard run --policy` and the decider accept is a
+    cell's policy.kind too, adaptive_paper included (a reproduction run is described, and replayed, by its file);
+    "off" is a run mode (`--no-avoidance`), not a cell's policy."""
+    from protocol.messages import LAWS, POLICIES
+
+    assert "adaptive_paper" in POLICIES
+    for kind in POLICIES:
+        for law in LAWS:
+            d = base_doc()
+            d["policy"].update(kind=kind, law=law)
+            cell = load_cell(write(tmp_path, d))
+            assert (cell.policy.kind, cell.policy.law) == (kind, law)
+    for kind, law, where in (("off", "linear", "policy.kind"), ("adaptive_v2", "linear", "policy.kind"), ("constant", "none", "policy.law")):
+        d = base_doc()
+        d["policy"].update(kind=kind, law=law)
+        expect_error(tmp_path, d, where, "not one of")
+    run, dec = _choices("run"), _choices("decider")
+    assert run["policy"] == POLICIES and run["law"] == LAWS
+    assert dec["policy"] == (*POLICIES, "off") and dec["law"] == LAWS
+
+
+def _choices(verb: str) -> dict[str, tuple]:
+    """A `cellguard VERB` option's dest -> its choices."""
+    import argparse
+
+    from services.cli import build_parser
+
+    sub = next(a for a in build_parser(verb)._actions if isinstance(a, argparse._SubParsersAction)).choices[verb]
+    return {a.dest: tuple(a.choices) for a in sub._actions if a.choices}
+
+
 def test_sharding_validation(tmp_path):
     d = base_doc()
     d["sharding"] = {"ur5": [["base_link", "tool"], ["forearm_link"]]}

@@ -14,6 +14,7 @@ import yaml
 
 from protocol.keys import check_id
 from protocol.errors import ProtocolError
+from protocol.messages import LAWS, POLICIES
 
 PACKAGE_PREFIX = "package://"
 
@@ -107,8 +108,8 @@ class ObstacleSpec:
 
 @dataclass(frozen=True)
 class PolicySpec:
-    kind: str = "constant"  # constant | adaptive
-    law: str = "rate_independent"  # rate_independent | paper | linear
+    kind: str = "constant"  # one of protocol.messages.POLICIES
+    law: str = "rate_independent"  # one of protocol.messages.LAWS
     d_min: float = 0.02
     d_max: float = 0.45
     d_bar: float = 0.3
@@ -555,9 +556,9 @@ def _policy(doc: _Doc, v: Any, path: str) -> PolicySpec:
     for k, x in d.items():
         p = _join(path, k)
         if k == "kind":
-            vals[k] = doc.string(x, p, ("constant", "adaptive"))
+            vals[k] = doc.string(x, p, POLICIES)
         elif k == "law":
-            vals[k] = doc.string(x, p, ("rate_independent", "paper", "linear"))
+            vals[k] = doc.string(x, p, LAWS)
         elif k == "auto_resume":
             vals[k] = doc.boolean(x, p)
         elif k == "recovery":

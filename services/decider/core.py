@@ -6,12 +6,9 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from protocol.messages import Closest, Override
+from protocol.messages import LAWS, POLICIES, Closest, Override, Resume
 from services.common.cell import Cell, PolicySpec, self_horizon
-from protocol.messages import Resume
 
-POLICIES = ("constant", "adaptive", "adaptive_paper")
-LAWS = ("rate_independent", "paper", "linear")
 APPROACH = ("own", "relative")
 
 RESTART_VALUE = 0.1  # a released HOLD, and a decider that has just started, begin here and recover
@@ -170,8 +167,8 @@ class Decider:
     ``tick`` at each recorded "deadline" Override's stamp and ``on_resume`` at each Resume's, reproduces it.
 
     :param cell: the loaded cell (robots, braking, rate and policy parameters).
-    :param policy: "constant" | "adaptive" | "adaptive_paper"; None: the cell's policy.kind.
-    :param law: "rate_independent" | "paper" | "linear"; None: the cell's policy.law.
+    :param policy: one of POLICIES; None: the cell's policy.kind.
+    :param law: one of LAWS; None: the cell's policy.law.
     :param approach: "own" (default) or "relative", see is_approaching.
     :param deadband: m/s of closing speed that still counts as not approaching.
     :param deadline_s: no Closest for a robot for longer than this -> HOLD "deadline"; None: the

@@ -9,9 +9,10 @@ import time
 
 import msgspec
 
+from protocol.messages import LAWS, POLICIES, POLICY_OFF
 from services.common.cliargs import non_negative, positive
 from services.common.zenoh_io import add_zenoh_arguments
-from services.decider.core import APPROACH, DEADBAND, LAWS, POLICIES
+from services.decider.core import APPROACH, DEADBAND
 
 WAKE_S = 0.002  # longest the loop waits with nothing to read: bounds the jitter of deadline HOLDs
 BATCH = 64  # samples handled before the deadlines are checked again
@@ -24,7 +25,7 @@ RESUME_AHEAD_S = 5.0
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("cell", metavar="CELL", help="cell file (YAML)")
-    p.add_argument("--policy", choices=POLICIES + ("off",), help="warning zone: constant (1), adaptive (2, braking distance) or "
+    p.add_argument("--policy", choices=(*POLICIES, POLICY_OFF), help="warning zone: constant (1), adaptive (2, braking distance) or "
                    "adaptive_paper (2 as printed, reproduction only); off: no avoidance, every cycle's joints answered with "
                    "100 %% (measuring runs only); default: the cell's policy.kind")
     p.add_argument("--law", choices=LAWS, help="override law; default: the cell's policy.law")
@@ -58,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     except CellError as exc:
         _err(f"error: {exc}")
         return 2
-    if args.policy == "off":
+    if args.policy == POLICY_OFF:
         return _run_off(args, cell)
     try:
         core = Decider(cell, args.policy, args.law, approach=args.approach, deadband=args.deadband,
@@ -183,7 +184,7 @@ def _run_off(args, cell) -> int:
     while the distances are only measured (runs that show what happens without cellguard)."""
     from protocol import keys
     from protocol.errors import ProtocolError
-    from protocol.messages import JointState, Override, decode
+    from protocol.messages import LAW_OFF, JointState, Override, decode
     from services.common.zenoh_io import Inbox, Outbox, instance_id, open_session
 
     session = open_session(args)
@@ -208,7 +209,7 @@ def _run_off(args, cell) -> int:
                     js = None
                 if js is not None and js.robot in robots and js.cell == cell.name:
                     out.put(robots[js.robot], Override(cell=cell.name, robot=js.robot, cycle=js.cycle, stamp_ns=time.time_ns(), value=1.0,
-                                                       hold=False, policy="off", law="none", distance=p.d_max, d_min=p.d_min,
+                                                       hold=False, policy=POLICY_OFF, law=LAW_OFF, distance=p.d_max, d_min=p.d_min,
                                                        d_max=p.d_max, approaching=False, reason="clear", decider=instance_id()))
                 item = inbox.get_nowait()
     finally:

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from protocol.keys import shard_name
+from protocol.messages import LAWS, POLICIES, POLICY_OFF
 from services.common.zenoh_io import DEFAULT_ENDPOINT
 
 DEFAULT_CELL = Path(__file__).resolve().parent.parent.parent / "cells" / "two_arm.yaml"
@@ -24,8 +25,8 @@ def add_arguments(p) -> None:
     p.add_argument("cell", nargs="?", default=str(DEFAULT_CELL), metavar="CELL", help="cell file (default: cells/two_arm.yaml)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: when every program has finished)")
     p.add_argument("--no-avoidance", action="store_true", help="run the programs at full speed: distances are measured, never acted on")
-    p.add_argument("--policy", choices=("constant", "adaptive", "adaptive_paper"), help="override policy (default: the cell's)")
-    p.add_argument("--law", choices=("rate_independent", "paper", "linear"), help="override law (default: the cell's)")
+    p.add_argument("--policy", choices=POLICIES, help="override policy (default: the cell's)")
+    p.add_argument("--law", choices=LAWS, help="override law (default: the cell's)")
     p.add_argument("--record", metavar="FILE.mcap", help="record every message to MCAP")
     p.add_argument("--listen", default=DEFAULT_ENDPOINT, metavar="ENDPOINT",
                    help=f"Zenoh endpoint the run listens on, for any subscriber to watch (default {DEFAULT_ENDPOINT})")
@@ -193,7 +194,7 @@ def _run(cell, args, logdir: Path, out) -> dict:
             pin = [] if cpu is None else ["--cpus", str(cpu)]
             group.append(start(f"worker-{rid}-{shard_name(k, n)}", ["worker", cellfile, "--robot", rid, "--shard", f"{k}/{n}", *pin, *z], "ready"))
         group.append(start("aggregator", ["aggregator", cellfile, *z], "aggregator ready"))
-        dec = ["decider", cellfile, "--policy", policy if avoidance else "off", *z]
+        dec = ["decider", cellfile, "--policy", policy if avoidance else POLICY_OFF, *z]
         if args.law:
             dec += ["--law", args.law]
         group.append(start("decider", dec, "decider ready"))
