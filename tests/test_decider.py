@@ -615,3 +615,39 @@ def test_adaptive_zone_grows_with_the_age_of_the_data(cell):
     assert p.d_bar < fresh < late < p.d_max
     assert late - fresh == pytest.approx(1.3 * 0.010, abs=1e-12)  # v times the 10 ms more
     assert dec.on_closest(msg, msg.stamp_ns + 11 * MS)[0].d_max == pytest.approx(late)
+
+
+# --- policy off: no avoidance, measuring only -------------------------------------
+
+
+def joint_state(robot="ur5", cycle=0, cell="two_arm"):
+    from protocol.messages import JointState
+
+    return JointState(cell=cell, robot=robot, cycle=cycle, stamp_ns=T0 + cycle * 4 * MS, received_ns=T0 + cycle * 4 * MS + MS,
+                      positions=(0.0,) * 6, velocities=(0.0,) * 6, override=1.0, state="RUN")
+
+
+def test_policy_off_answers_every_joint_state_with_full_speed_and_decides_nothing_else(cell):
+    dec = Decider(cell, "off", "linear")
+    assert (dec.policy, dec.law, dec.coordinator) == ("off", "none", None)
+    p = cell.policy
+    for cycle in range(3):
+        for robot in dec.robots:
+            now = T0 + cycle * 4 * MS + LAT
+            (o,) = dec.on_joints(joint_state(robot, cycle), now)
+            assert o == Override(cell="two_arm", robot=robot, cycle=cycle, stamp_ns=now, value=1.0, hold=False, policy="off",
+                                 law="none", distance=p.d_max, d_min=p.d_min, d_max=p.d_max, approaching=False, reason="clear")
+    # no deadline, no Closest, no resume: a run without avoidance is never held by the decider
+    assert dec.tick(T0 + 10**10) == [] and dec.on_closest(closest(0.0, 1.0), T0 + 10**10) == []
+    assert dec.resume("ur5", T0 + 10**10) == [] and not dec.state("ur5").hold
+    with pytest.raises(ValueError, match="no robot"):
+        dec.on_joints(joint_state("ur3"), T0)
+    with pytest.raises(ValueError, match="cell"):
+        dec.on_joints(joint_state(cell="elsewhere"), T0)
+
+
+def test_joint_states_decide_nothing_under_a_real_policy(cell):
+    dec = Decider(cell, "constant")
+    assert dec.on_joints(joint_state(), T0) == []
+    with pytest.raises(ValueError, match="unknown policy"):
+        Decider(cell, "none")

@@ -171,6 +171,33 @@ def test_policy_and_law_flags_are_what_runs(spawn, router, overrides, pumps):
     assert o.d_max == 0.3 and o.reason == "clear"
 
 
+def test_policy_off_answers_every_cycles_joints_with_full_speed(spawn, router, overrides, zsession):
+    """`cellguard run --no-avoidance`'s decider: every JointState answered with 100 % on its cycle, nothing held."""
+    from protocol.messages import JointState
+
+    dec = spawn(["decider", TWO_ARM, "--connect", router, "--policy", "off", "--deadline", "0.05"], name="decider")
+    ready = dec.wait_output("decider ready", timeout=WAIT)
+    assert "decider ready: cell two_arm, policy off (no avoidance), robots ur5, ur10" in ready
+    pub = zsession.declare_publisher(keys.joints(CELL, "ur10"))
+    closest_pub = zsession.declare_publisher(keys.closest(CELL, "ur10"))
+    cycle = 0
+    end = time.monotonic() + WAIT
+    while not overrides.of("ur10") and time.monotonic() < end:
+        cycle += 1
+        pub.put(encode(JointState(cell=CELL, robot="ur10", cycle=cycle, stamp_ns=time.time_ns(), received_ns=time.time_ns(),
+                                  positions=(0.0,) * 6, velocities=(0.0,) * 6, override=1.0, state="RUN")))
+        closest_pub.put(encode(closest(0.0, robot="ur10", cycle=cycle)))  # contact: not listened to with policy off
+        time.sleep(0.02)
+    time.sleep(0.3)  # a deadline's worth several times over: no HOLD may follow
+    got = overrides.of("ur10")
+    assert got and overrides.of("ur5") == []
+    assert all((o.value, o.hold, o.policy, o.law, o.reason, o.approaching) == (1.0, False, "off", "none", "clear", False) for o in got)
+    assert {o.cycle for o in got} <= set(range(1, cycle + 1)) and all(o.decider for o in got)
+    pub.undeclare()
+    closest_pub.undeclare()
+    assert dec.stop() == 0
+
+
 def test_garbage_is_reported_and_ends_in_a_deadline_hold(spawn, router, overrides, pumps, zsession):
     dec = start_decider(spawn, router, "--deadline", "0.2")
     pump = pumps()

@@ -6,7 +6,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from protocol.messages import LAWS, POLICIES, Closest, Override, Resume
+from protocol.messages import LAW_OFF, LAWS, POLICIES, POLICY_OFF, Closest, JointState, Override, Resume
 from services.common.cell import Cell, PolicySpec, self_horizon
 
 APPROACH = ("own", "relative")
@@ -167,8 +167,12 @@ class Decider:
     ``tick`` at each recorded "deadline" Override's stamp and ``on_resume`` at each Resume's, reproduces it.
 
     :param cell: the loaded cell (robots, braking, rate and policy parameters).
-    :param policy: one of POLICIES; None: the cell's policy.kind.
-    :param law: one of LAWS; None: the cell's policy.law.
+    Policy "off" (POLICY_OFF) decides nothing: every JointState is answered with 100 % (``on_joints``), so the
+    gateway's deadline keeps the link honest while the distances are only measured (runs that show what happens
+    without cellguard); Closest and Resume are then not listened to and ``tick`` has no deadline.
+
+    :param policy: one of POLICIES or POLICY_OFF; None: the cell's policy.kind.
+    :param law: one of LAWS; None: the cell's policy.law (policy off: LAW_OFF whatever is given).
     :param approach: "own" (default) or "relative", see is_approaching.
     :param deadband: m/s of closing speed that still counts as not approaching.
     :param deadline_s: no Closest for a robot for longer than this -> HOLD "deadline"; None: the
@@ -187,10 +191,10 @@ class Decider:
         self.cell = cell
         self.spec: PolicySpec = cell.policy
         self.policy = policy or cell.policy.kind
-        self.law = law or cell.policy.law
-        if self.policy not in POLICIES:
-            raise ValueError(f"unknown policy {self.policy!r} (expected one of {', '.join(POLICIES)})")
-        if self.law not in LAWS:
+        self.law = LAW_OFF if self.policy == POLICY_OFF else law or cell.policy.law
+        if self.policy not in (*POLICIES, POLICY_OFF):
+            raise ValueError(f"unknown policy {self.policy!r} (expected one of {', '.join((*POLICIES, POLICY_OFF))})")
+        if self.law not in LAWS and self.policy != POLICY_OFF:
             raise ValueError(f"unknown law {self.law!r} (expected one of {', '.join(LAWS)})")
         if approach not in APPROACH:
             raise ValueError(f"unknown approach mode {approach!r} (expected one of {', '.join(APPROACH)})")
@@ -220,7 +224,8 @@ class Decider:
         self.start_ns = start_ns
         self._resumes: deque[tuple[str, str, int]] = deque(maxlen=_RESUME_MEMORY)
         # robots that share space yield before they meet (see coordination.py); one robot has no one to wait for
-        self.coordinator = coordinator_for(cell) if coordinate and len(cell.robots) > 1 else None
+        coordinate = coordinate and len(cell.robots) > 1 and self.policy != POLICY_OFF
+        self.coordinator = coordinator_for(cell) if coordinate else None
 
     # --- public steps ------------------------------------------------------------
 
@@ -233,10 +238,12 @@ class Decider:
         return RobotState(r.id, r.value, r.hold_kind is not None, r.hold_kind, r.reason, r.cycle, r.distance, r.d_max, r.approaching)
 
     def on_closest(self, msg: Closest, now_ns: int) -> list[Override]:
-        """One Closest arrived at decider time now_ns: the robot's Override. Raises ValueError for another cell or an unknown robot."""
+        """One Closest arrived at decider time now_ns: the robot's Override (none with policy off). Raises ValueError for another cell or an unknown robot."""
         if msg.cell != self.cell.name:
             raise ValueError(f"Closest for cell {msg.cell!r}, this decider serves {self.cell.name!r}")
         r = self._robot(msg.robot)
+        if self.policy == POLICY_OFF:
+            return []
         self._begin(now_ns)
         newer = r.arrival_ns is None or msg.cycle > r.cycle or (r.stamp_ns is not None and msg.stamp_ns > r.stamp_ns)
         if not newer:
@@ -351,8 +358,23 @@ class Decider:
         r.warning_ratio = None
         return [self._emit(r, zone, now_ns)]
 
+    def on_joints(self, msg: JointState, now_ns: int) -> list[Override]:
+        """Policy off: a robot's JointState arrived at now_ns, answered with 100 % on its cycle. Any other policy
+        decides on Closest only: []. ValueError for another cell or an unknown robot."""
+        if msg.cell != self.cell.name:
+            raise ValueError(f"JointState for cell {msg.cell!r}, this decider serves {self.cell.name!r}")
+        self._robot(msg.robot)
+        if self.policy != POLICY_OFF:
+            return []
+        s = self.spec
+        return [Override(cell=self.cell.name, robot=msg.robot, cycle=msg.cycle, stamp_ns=now_ns, value=1.0, hold=False,
+                         policy=self.policy, law=self.law, distance=s.d_max, d_min=s.d_min, d_max=s.d_max, approaching=False,
+                         reason="clear")]
+
     def tick(self, now_ns: int) -> list[Override]:
         """Deadline checks at decider time now_ns: a HOLD "deadline" for every robot silent for longer than the deadline, repeated once per deadline."""
+        if self.policy == POLICY_OFF:
+            return []
         self._begin(now_ns)
         out = []
         for r in self._robots.values():

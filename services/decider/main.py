@@ -15,6 +15,7 @@ from services.common.zenoh_io import add_zenoh_arguments
 from services.decider.core import APPROACH, DEADBAND
 
 WAKE_S = 0.002  # longest the loop waits with nothing to read: bounds the jitter of deadline HOLDs
+OFF_WAKE_S = 0.2  # the same with policy off, which has no deadlines
 BATCH = 64  # samples handled before the deadlines are checked again
 CLOSEST, RESUME, JOINTS = range(3)
 # A resume request is acted on only while it is this fresh (by its stamp against this host's clock): a
@@ -48,7 +49,7 @@ def _err(msg: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from protocol import keys
     from protocol.errors import ProtocolError
-    from protocol.messages import Closest, decode
+    from protocol.messages import Closest, JointState, decode
     from services.common.cell import CellError, load_cell
     from services.common.zenoh_io import Inbox, Outbox, instance_id, open_session
     from services.decider.core import Decider
@@ -59,8 +60,6 @@ def run(args: argparse.Namespace) -> int:
     except CellError as exc:
         _err(f"error: {exc}")
         return 2
-    if args.policy == POLICY_OFF:
-        return _run_off(args, cell)
     try:
         core = Decider(cell, args.policy, args.law, approach=args.approach, deadband=args.deadband,
                        deadline_s=args.deadline, max_age_s=args.max_age)
@@ -78,8 +77,12 @@ def run(args: argparse.Namespace) -> int:
     out = Outbox(session)
     token = session.liveliness().declare_token(keys.alive(cell.name, "decider", instance_id()))
     inbox = Inbox(session)
-    inbox.subscribe(keys.all_closest(cell.name), CLOSEST)
-    inbox.subscribe(keys.all_resume(cell.name), RESUME)
+    off = core.policy == POLICY_OFF
+    if off:
+        inbox.subscribe(keys.all_joints(cell.name), JOINTS)
+    else:
+        inbox.subscribe(keys.all_closest(cell.name), CLOSEST)
+        inbox.subscribe(keys.all_resume(cell.name), RESUME)
     override_keys = {r: keys.override(cell.name, r) for r in core.robots}
     core.start_ns = clock()
 
@@ -150,16 +153,35 @@ def run(args: argparse.Namespace) -> int:
             print(f"decider: resume of {robot} from {msg.source}: {state}", flush=True)
         publish(res)
 
-    print(f"decider ready: cell {cell.name}, policy {core.policy}, law {core.law}, approach {core.approach}, "
-          f"deadline {core.deadline_s:g} s, robots {', '.join(core.robots)}", flush=True)
+    def on_joints(sample) -> None:
+        key = str(sample.key_expr)
+        now = clock()
+        try:
+            msg = decode(sample.payload.to_bytes(), JointState)
+        except ProtocolError as exc:
+            reject("malformed", key, str(exc), now)
+            return
+        if msg.cell != cell.name:
+            reject("cell", key, f"JointState for cell {msg.cell!r}; this decider serves {cell.name!r}", now)
+        elif msg.robot not in override_keys:
+            reject("robot", key, f"JointState for robot {msg.robot!r} (cell robots: {', '.join(core.robots)})", now)
+        else:
+            publish(core.on_joints(msg, now))
+
+    handlers = {CLOSEST: on_closest, RESUME: on_resume, JOINTS: on_joints}
+    if off:
+        print(f"decider ready: cell {cell.name}, policy off (no avoidance), robots {', '.join(core.robots)}", flush=True)
+    else:
+        print(f"decider ready: cell {cell.name}, policy {core.policy}, law {core.law}, approach {core.approach}, "
+              f"deadline {core.deadline_s:g} s, robots {', '.join(core.robots)}", flush=True)
     try:
         while not stop:
             # Wake on each sample (no polling delay), and at least every WAKE_S for the deadlines.
-            item = inbox.get(WAKE_S)
+            item = inbox.get(OFF_WAKE_S if off else WAKE_S)
             n = 0
             while item is not None and n < BATCH:
                 tag, sample = item
-                (on_closest if tag == CLOSEST else on_resume)(sample)
+                handlers[tag](sample)
                 n += 1
                 item = inbox.get_nowait() if n < BATCH else None
             publish(core.tick(clock()))
@@ -178,46 +200,3 @@ def run(args: argparse.Namespace) -> int:
             session.close()
     return 0
 
-
-def _run_off(args, cell) -> int:
-    """No avoidance: answer every cycle's joints with 100 %, so the gateway's deadline keeps the link honest
-    while the distances are only measured (runs that show what happens without cellguard)."""
-    from protocol import keys
-    from protocol.errors import ProtocolError
-    from protocol.messages import LAW_OFF, JointState, Override, decode
-    from services.common.zenoh_io import Inbox, Outbox, instance_id, open_session
-
-    session = open_session(args)
-    out = Outbox(session)
-    token = session.liveliness().declare_token(keys.alive(cell.name, "decider", instance_id()))
-    inbox = Inbox(session)
-    inbox.subscribe(keys.all_joints(cell.name), JOINTS)
-    stop = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.append(True))
-    robots = {r.id: keys.override(cell.name, r.id) for r in cell.robots}
-    p = cell.policy
-    print(f"decider ready: cell {cell.name}, policy off (no avoidance), robots {', '.join(robots)}", flush=True)
-    try:
-        while not stop:
-            item = inbox.get(0.2)
-            while item is not None:
-                _, sample = item
-                try:
-                    js = decode(sample.payload.to_bytes(), JointState)
-                except ProtocolError:
-                    js = None
-                if js is not None and js.robot in robots and js.cell == cell.name:
-                    out.put(robots[js.robot], Override(cell=cell.name, robot=js.robot, cycle=js.cycle, stamp_ns=time.time_ns(), value=1.0,
-                                                       hold=False, policy=POLICY_OFF, law=LAW_OFF, distance=p.d_max, d_min=p.d_min,
-                                                       d_max=p.d_max, approaching=False, reason="clear", decider=instance_id()))
-                item = inbox.get_nowait()
-    finally:
-        from services.common.zenoh_io import shutdown_watchdog
-
-        with shutdown_watchdog("decider"):
-            inbox.close()
-            token.undeclare()
-            out.close()
-            session.close()
-    return 0
