@@ -93,7 +93,7 @@ class Inputs:
         self.robots = [r.id for r in cell.robots]
         self.joints = {r.id: len(r.joints) for r in cell.robots}
         self.links = {r.id: list(r.all_links) for r in cell.robots}
-        self.shards = {r.id: [f"{k}of{cell.shards(r.id).count}" for k in range(cell.shards(r.id).count)] for r in cell.robots}
+        self.shards = {r.id: [keys.shard_name(k, cell.shards(r.id).count) for k in range(cell.shards(r.id).count)] for r in cell.robots}
         self.obstacles = [o.id for o in cell.obstacles]
         self.targets = (
             [("gateway", "override", r) for r in self.robots]
@@ -452,7 +452,7 @@ def run_cell(cell_path: str, count: int, rate: float, seed: int, record: str | N
         for r in cell.robots:
             n = cell.shards(r.id).count
             for k in range(n):
-                start(f"worker-{r.id}-{k}of{n}", ["worker", str(cell_file), "--robot", r.id, "--shard", f"{k}/{n}", *z], "ready")
+                start(f"worker-{r.id}-{keys.shard_name(k, n)}", ["worker", str(cell_file), "--robot", r.id, "--shard", f"{k}/{n}", *z], "ready")
         start("aggregator", ["aggregator", str(cell_file), *z], "aggregator ready")
         start("decider", ["decider", str(cell_file), *z], "decider ready")
         port = free_port()
