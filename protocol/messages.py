@@ -158,7 +158,7 @@ class Override(Message, frozen=True, kw_only=True):
     value: Annotated[Fraction, _doc("speed override 0..1 (0 with hold)")]
     hold: Annotated[bool, _doc("the robot must stand (value 0)")]
     policy: Annotated[str, _doc(" | ".join((*POLICIES, POLICY_OFF)))]
-    law: Annotated[str, _doc(" | ".join(LAWS))]
+    law: Annotated[str, _doc(" | ".join(LAWS) + f" ({LAW_OFF} with policy {POLICY_OFF})")]
     distance: Annotated[Distance, _doc("m, the distance decided on")]
     d_min: Annotated[Distance, _doc("m, HOLD at or under it")]
     d_max: Annotated[Distance, _doc("m, the zone's outer edge used: slowing starts under it")]
