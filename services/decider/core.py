@@ -166,11 +166,11 @@ class Decider:
     deadline), then calls ``on_closest`` at each recorded Override's stamp_ns (it is the now it ran at),
     ``tick`` at each recorded "deadline" Override's stamp and ``on_resume`` at each Resume's, reproduces it.
 
-    :param cell: the loaded cell (robots, braking, rate and policy parameters).
     Policy "off" (POLICY_OFF) decides nothing: every JointState is answered with 100 % (``on_joints``), so the
     gateway's deadline keeps the link honest while the distances are only measured (runs that show what happens
     without cellguard); Closest and Resume are then not listened to and ``tick`` has no deadline.
 
+    :param cell: the loaded cell (robots, braking, rate and policy parameters).
     :param policy: one of POLICIES or POLICY_OFF; None: the cell's policy.kind.
     :param law: one of LAWS; None: the cell's policy.law (policy off: LAW_OFF whatever is given).
     :param approach: "own" (default) or "relative", see is_approaching.
