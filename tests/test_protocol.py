@@ -22,6 +22,7 @@ from protocol.messages import (
     ObstaclePose,
     Override,
     SimTruth,
+    check_version,
     decode,
     encode,
     json_schema,
@@ -81,6 +82,19 @@ def test_unmatched_keys_are_errors_naming_the_key(bad):
     assert repr(bad) in str(ei.value)
 
 
+def test_shard_names_are_built_and_parsed_by_keys():
+    assert [keys.shard_name(k, 3) for k in range(3)] == ["0of3", "1of3", "2of3"]
+    for k, n in ((0, 1), (1, 2), (11, 12)):
+        assert keys.parse_shard_name(keys.shard_name(k, n)) == (k, n)
+    assert keys.parse(keys.distance("c", "r", keys.shard_name(1, 2))).shard == "1of2"
+    for bad in ["", "0", "of", "1of", "of2", "2of2", "3of2", "01of2", "1of02", "-1of2", "+1of2", "1 of 2", "1of2x", "１of2"]:
+        with pytest.raises(ProtocolError, match="invalid shard"):
+            keys.parse_shard_name(bad)
+    for k, n in ((2, 2), (-1, 2), (0, 0)):
+        with pytest.raises(ProtocolError, match="invalid shard"):
+            keys.shard_name(k, n)
+
+
 def test_builders_reject_bad_ids():
     for bad in ["", "a/b", "a*", "x" * 65, "a b", "**"]:
         with pytest.raises(ProtocolError, match="invalid robot id"):
@@ -135,6 +149,17 @@ def test_codec_rejections(msg):
         assert cls.__name__ in str(ei.value), name
     with pytest.raises(ProtocolError, match="unknown schema_version 99"):
         decode(cases["unknown version"], cls)
+    # another version whose fields also differ is named by its version, not by the first field that fails
+    older = json.dumps({k: v for k, v in good.items() if k != "cell"} | {"schema_version": SCHEMA_VERSION - 1}).encode()
+    with pytest.raises(ProtocolError, match=f"unknown schema_version {SCHEMA_VERSION - 1} \\(this build speaks {SCHEMA_VERSION}\\)"):
+        decode(older, cls)
+
+
+def test_the_version_check_is_one_function():
+    check_version(Override, SCHEMA_VERSION)
+    check_version(Override, None)  # not known: the field checks speak
+    with pytest.raises(ProtocolError, match=f"Override: unknown schema_version {SCHEMA_VERSION + 1} \\(this build speaks"):
+        check_version(Override, SCHEMA_VERSION + 1)
 
 
 def test_out_of_range_values_rejected():

@@ -7,12 +7,9 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Iterable
 
-from protocol.messages import Closest, Override
+from protocol.messages import LAW_OFF, LAWS, POLICIES, POLICY_OFF, Closest, JointState, Override, Resume
 from services.common.cell import Cell, PolicySpec, self_horizon
-from protocol.messages import Resume
 
-POLICIES = ("constant", "adaptive", "adaptive_paper")
-LAWS = ("rate_independent", "paper", "linear")
 APPROACH = ("own", "relative")
 
 RESTART_VALUE = 0.1  # a released HOLD, and a decider that has just started, begin here and recover
@@ -197,9 +194,13 @@ class Decider:
     deadline), then calls ``on_closest`` at each recorded Override's stamp_ns (it is the now it ran at),
     ``tick`` at each recorded "deadline" Override's stamp and ``on_resume`` at each Resume's, reproduces it.
 
+    Policy "off" (POLICY_OFF) decides nothing: every JointState is answered with 100 % (``on_joints``), so the
+    gateway's deadline keeps the link honest while the distances are only measured (runs that show what happens
+    without cellguard); Closest and Resume are then not listened to and ``tick`` has no deadline.
+
     :param cell: the loaded cell (robots, braking, rate and policy parameters).
-    :param policy: "constant" | "adaptive" | "adaptive_paper"; None: the cell's policy.kind.
-    :param law: "rate_independent" | "paper" | "linear"; None: the cell's policy.law.
+    :param policy: one of POLICIES or POLICY_OFF; None: the cell's policy.kind.
+    :param law: one of LAWS; None: the cell's policy.law (policy off: LAW_OFF whatever is given).
     :param approach: "own" (default) or "relative", see is_approaching.
     :param deadband: m/s of closing speed that still counts as not approaching.
     :param deadline_s: no Closest for a robot for longer than this -> HOLD "deadline"; None: the
@@ -218,10 +219,10 @@ class Decider:
         self.cell = cell
         self.spec: PolicySpec = cell.policy
         self.policy = policy or cell.policy.kind
-        self.law = law or cell.policy.law
-        if self.policy not in POLICIES:
-            raise ValueError(f"unknown policy {self.policy!r} (expected one of {', '.join(POLICIES)})")
-        if self.law not in LAWS:
+        self.law = LAW_OFF if self.policy == POLICY_OFF else law or cell.policy.law
+        if self.policy not in (*POLICIES, POLICY_OFF):
+            raise ValueError(f"unknown policy {self.policy!r} (expected one of {', '.join((*POLICIES, POLICY_OFF))})")
+        if self.law not in LAWS and self.policy != POLICY_OFF:
             raise ValueError(f"unknown law {self.law!r} (expected one of {', '.join(LAWS)})")
         if approach not in APPROACH:
             raise ValueError(f"unknown approach mode {approach!r} (expected one of {', '.join(APPROACH)})")
@@ -254,7 +255,8 @@ class Decider:
         self.start_ns = start_ns
         self._resumes: deque[tuple[str, str, int]] = deque(maxlen=_RESUME_MEMORY)
         # robots that share space yield before they meet (see coordination.py); one robot has no one to wait for
-        self.coordinator = coordinator_for(cell) if coordinate and len(cell.robots) > 1 else None
+        coordinate = coordinate and len(cell.robots) > 1 and self.policy != POLICY_OFF
+        self.coordinator = coordinator_for(cell) if coordinate else None
 
     # --- public steps ------------------------------------------------------------
 
@@ -267,10 +269,12 @@ class Decider:
         return RobotState(r.id, r.value, r.hold_kind is not None, r.hold_kind, r.reason, r.cycle, r.distance, r.d_max, r.approaching)
 
     def on_closest(self, msg: Closest, now_ns: int) -> list[Override]:
-        """One Closest arrived at decider time now_ns: the robot's Override. Raises ValueError for another cell or an unknown robot."""
+        """One Closest arrived at decider time now_ns: the robot's Override (none with policy off). Raises ValueError for another cell or an unknown robot."""
         if msg.cell != self.cell.name:
             raise ValueError(f"Closest for cell {msg.cell!r}, this decider serves {self.cell.name!r}")
         r = self._robot(msg.robot)
+        if self.policy == POLICY_OFF:
+            return []
         self._begin(now_ns)
         newer = r.arrival_ns is None or msg.cycle > r.cycle or (r.stamp_ns is not None and msg.stamp_ns > r.stamp_ns)
         if not newer:
@@ -388,10 +392,25 @@ class Decider:
         r.warning_ratio = None
         return [self._emit(r, zone, now_ns)]
 
+    def on_joints(self, msg: JointState, now_ns: int) -> list[Override]:
+        """Policy off: a robot's JointState arrived at now_ns, answered with 100 % on its cycle. Any other policy
+        decides on Closest only: []. ValueError for another cell or an unknown robot."""
+        if msg.cell != self.cell.name:
+            raise ValueError(f"JointState for cell {msg.cell!r}, this decider serves {self.cell.name!r}")
+        self._robot(msg.robot)
+        if self.policy != POLICY_OFF:
+            return []
+        s = self.spec
+        return [Override(cell=self.cell.name, robot=msg.robot, cycle=msg.cycle, stamp_ns=now_ns, value=1.0, hold=False,
+                         policy=self.policy, law=self.law, distance=s.d_max, d_min=s.d_min, d_max=s.d_max, approaching=False,
+                         reason="clear")]
+
     def tick(self, now_ns: int) -> list[Override]:
         """Deadline checks at decider time now_ns: a HOLD "deadline" for every robot silent for longer than the deadline,
         repeated once per deadline; before that, a robot silent for LATE_CYCLES cycles is decided on the motion
         bound ("late", once a cycle, see late_bound)."""
+        if self.policy == POLICY_OFF:
+            return []
         self._begin(now_ns)
         out = []
         for r in self._robots.values():
