@@ -101,11 +101,7 @@ class Outbox:
         pub.put(data)
 
     def close(self):
-        for p in self._pubs.values():
-            try:
-                p.undeclare()
-            except Exception:
-                pass
+        undeclare(*self._pubs.values())
         self._pubs.clear()
 
 
@@ -160,11 +156,8 @@ class Inbox:
             return None
 
     def close(self):
-        for s in self._subs:
-            try:
-                s.undeclare()
-            except Exception:
-                pass
+        undeclare(*self._subs)
+        self._subs.clear()
 
 
 def stop_flag():
@@ -180,6 +173,15 @@ def stop_flag():
 
 def liveliness_token(session, key: str):
     return session.liveliness().declare_token(key)
+
+
+def undeclare(*entities) -> None:
+    """Undeclare each Zenoh entity; one that fails (its peer gone, already undeclared) does not keep the rest."""
+    for e in entities:
+        try:
+            e.undeclare()
+        except Exception:
+            pass
 
 
 SHUTDOWN_S = 8.0  # below the launcher's stop timeout (10 s)
