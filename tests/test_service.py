@@ -1,4 +1,4 @@
-"""The service shell (services.common.service) on a real Zenoh session."""
+"""The service shell (services.common.service) on a real Zenoh session, and the gateway's reconnect backoff."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from conftest import free_port
 from protocol import keys
 from protocol.messages import ObstaclePose, decode
 from services.common.service import Service
+from services.gateway.controller_link import BACKOFF_MAX_S, BACKOFF_MIN_S, Backoff
 
 
 @pytest.fixture
@@ -113,3 +114,19 @@ def test_run_closes_when_the_turn_fails(svc):
     with pytest.raises(RuntimeError):
         svc.run(turn)
     assert svc.session.is_closed()
+
+
+def test_backoff_doubles_up_to_the_most_and_starts_over_once_connected():
+    b = Backoff()
+    assert b.due(0)
+    waits = []
+    now = 0
+    for _ in range(8):
+        b.failed(now)
+        waits.append((b.retry_at - now) / 1e9)
+        assert not b.due(now) and b.due(b.retry_at)
+    assert waits[:3] == [BACKOFF_MIN_S, 2 * BACKOFF_MIN_S, 4 * BACKOFF_MIN_S]
+    assert max(waits) == BACKOFF_MAX_S and waits[-1] == BACKOFF_MAX_S
+    b.worked()
+    b.failed(now)
+    assert (b.retry_at - now) / 1e9 == BACKOFF_MIN_S
