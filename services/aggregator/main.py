@@ -9,10 +9,8 @@ from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import DistanceReport, decode
 from services.common.cell import CellError
-from services.common.loglimit import Refusals
-from services.common.zenoh_io import Inbox, Outbox, add_zenoh_arguments, warn, instance_id, liveliness_token, open_session, stop_flag
-
-REPORT = 0
+from services.common.service import Service
+from services.common.zenoh_io import add_zenoh_arguments
 
 
 def add_arguments(p) -> None:
@@ -39,65 +37,46 @@ def run(args) -> int:
         print("error: --deadline-ms must be > 0", file=sys.stderr)
         return 2
     agg = Aggregator(cell, int(deadline_s * 1e9))
-    session = session or open_session(args)
-    stop = stop_flag()
-    inbox = Inbox(session)
-    # Only the reports: they carry the witness velocities and which cycles they used (every
-    # other subscription would cost this process about 0.1 ms of CPU a sample).
-    inbox.subscribe(keys.all_distances(cell.name), REPORT)
-    out = Outbox(session)
-    token = liveliness_token(session, keys.alive(cell.name, "aggregator", instance_id()))
-    refusals = Refusals("aggregator")
+    svc = Service("aggregator", args, session=session)
 
-    def refuse(kind: str, where: str, problem: str) -> None:
-        line = refusals.refuse(kind, where, problem, time.monotonic_ns())
-        if line:
-            warn(line)
-
-    def take(sample) -> list:
+    def on_report(sample) -> None:
         where = str(sample.key_expr)
         try:
             k = keys.parse(where)
         except ProtocolError as exc:
-            refuse("key", where, str(exc))
-            return []
+            return svc.refuse("key", where, str(exc))
         try:
             msg = decode(sample.payload.to_bytes(), DistanceReport)
         except ProtocolError as exc:
-            refuse("malformed", where, str(exc))
-            return []
+            return svc.refuse("malformed", where, str(exc))
         if (msg.robot, msg.shard) != (k.robot, k.shard):
-            refuse("key", where, f"report of {msg.robot}/{msg.shard} on the key of {k.robot}/{k.shard}")
-            return []
+            return svc.refuse("key", where, f"report of {msg.robot}/{msg.shard} on the key of {k.robot}/{k.shard}")
         closest, why = agg.on_report(msg, time.time_ns())
         if why:
-            refuse(agg.last_refusal, where, why)
-        return closest
+            svc.refuse(agg.last_refusal, where, why)
+        publish(closest)
 
-    print(f"aggregator ready: {len(cell.robots)} robots, deadline {deadline_s * 1e3:.1f} ms", flush=True)
-    published = incomplete = 0
+    count = {"published": 0, "incomplete": 0}
+
+    def publish(closest, incomplete: bool = False) -> None:
+        for c in closest:
+            svc.out.put(keys.closest(cell.name, c.robot), c)
+            count["published"] += 1
+            count["incomplete"] += incomplete
+
+    # Only the reports: they carry the witness velocities and which cycles they used (every
+    # other subscription would cost this process about 0.1 ms of CPU a sample).
+    svc.subscribe(keys.all_distances(cell.name), on_report)
+    svc.alive(cell.name)
     # Wake at least a few times per deadline so incomplete cycles go out on time.
     wait = max(min(deadline_s / 4, 0.05), 0.0005)
-    try:
-        while not stop.is_set():
-            item = inbox.get(wait)
-            while item is not None:
-                for c in take(item[1]):
-                    out.put(keys.closest(cell.name, c.robot), c)
-                    published += 1
-                item = inbox.get_nowait()
-            for c in agg.tick(time.time_ns()):
-                out.put(keys.closest(cell.name, c.robot), c)
-                published += 1
-                incomplete += 1
-    finally:
-        warn(refusals.summary())  # before the teardown, which may end this process
-        from services.common.zenoh_io import shutdown_watchdog
 
-        with shutdown_watchdog("aggregator"):
-            inbox.close()
-            out.close()
-            token.undeclare()
-            session.close()
-    print(f"aggregator: {published} closest published ({incomplete} incomplete), {refusals.total} inputs refused", flush=True)
+    def turn() -> None:
+        svc.take(wait)
+        publish(agg.tick(time.time_ns()), incomplete=True)
+
+    svc.ready(f"aggregator ready: {len(cell.robots)} robots, deadline {deadline_s * 1e3:.1f} ms")
+    svc.run(turn, lambda: svc.warn(svc.refusals.summary()))  # the summary before the teardown, which may end this process
+    print(f"aggregator: {count['published']} closest published ({count['incomplete']} incomplete), "
+          f"{svc.refusals.total} inputs refused", flush=True)
     return 0

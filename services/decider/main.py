@@ -49,9 +49,11 @@ def run(args: argparse.Namespace) -> int:
     from protocol.errors import ProtocolError
     from protocol.messages import Closest, decode
     from services.common.cell import CellError, load_cell
-    from services.common.zenoh_io import Inbox, Outbox, instance_id, open_session
-    from services.decider.core import Decider
     from protocol.messages import Resume
+    from services.common.cycles import AheadGuard
+    from services.common.service import Service
+    from services.common.zenoh_io import instance_id
+    from services.decider.core import Decider
 
     try:
         cell = load_cell(args.cell)
@@ -67,43 +69,20 @@ def run(args: argparse.Namespace) -> int:
         _err(f"error: {exc}")
         return 2
 
-    # Stamps cross processes (wall clock); intervals follow the monotonic clock.
-    wall0, mono0 = time.time_ns(), time.monotonic_ns()
-
-    def clock() -> int:
-        return wall0 + time.monotonic_ns() - mono0
-
-    session = open_session(args)
-    out = Outbox(session)
-    token = session.liveliness().declare_token(keys.alive(cell.name, "decider", instance_id()))
-    inbox = Inbox(session)
-    inbox.subscribe(keys.all_closest(cell.name), CLOSEST)
-    inbox.subscribe(keys.all_resume(cell.name), RESUME)
+    svc = Service("decider", args)
+    clock = svc.clock
+    svc.alive(cell.name)
     override_keys = {r: keys.override(cell.name, r) for r in core.robots}
     core.start_ns = clock()
-
-    stop = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.append(True))
-
-    from services.common.cycles import AheadGuard
-    from services.common.loglimit import Refusals
-
-    refusals = Refusals("decider")
     # A Closest older than the newest one taken, or further ahead than the gateway can have counted, never
     # reaches the step: decided on, it would move the robot's override by data of another time.
     ahead = AheadGuard(cell.rate_hz)
-
-    def reject(kind: str, key: str, problem: str, now: int) -> None:
-        line = refusals.refuse(kind, key, problem, now)
-        if line:
-            _err(line)
-
+    reject = svc.refuse
     me = instance_id()  # named in every Override: the gateway follows one decider and holds on two
 
     def publish(overrides) -> None:
         for ov in overrides:
-            out.put(override_keys[ov.robot], msgspec.structs.replace(ov, decider=me))
+            svc.out.put(override_keys[ov.robot], msgspec.structs.replace(ov, decider=me))
 
     def on_closest(sample) -> None:
         key = str(sample.key_expr)
@@ -149,32 +128,17 @@ def run(args: argparse.Namespace) -> int:
             print(f"decider: resume of {robot} from {msg.source}: {state}", flush=True)
         publish(res)
 
-    print(f"decider ready: cell {cell.name}, policy {core.policy}, law {core.law}, approach {core.approach}, "
-          f"deadline {core.deadline_s:g} s, robots {', '.join(core.robots)}", flush=True)
-    try:
-        while not stop:
-            # Wake on each sample (no polling delay), and at least every WAKE_S for the deadlines.
-            item = inbox.get(WAKE_S)
-            n = 0
-            while item is not None and n < BATCH:
-                tag, sample = item
-                (on_closest if tag == CLOSEST else on_resume)(sample)
-                n += 1
-                item = inbox.get_nowait() if n < BATCH else None
-            publish(core.tick(clock()))
-    finally:
-        from services.common.zenoh_io import shutdown_watchdog
+    svc.subscribe(keys.all_closest(cell.name), on_closest)
+    svc.subscribe(keys.all_resume(cell.name), on_resume)
 
-        with shutdown_watchdog("decider"):
-            _err(refusals.summary())
-            inbox.close()
-            for thing in (token,):
-                try:
-                    thing.undeclare()
-                except Exception:
-                    pass
-            out.close()
-            session.close()
+    def turn() -> None:
+        # Wake on each sample (no polling delay), and at least every WAKE_S for the deadlines.
+        svc.take(WAKE_S, BATCH)
+        publish(core.tick(clock()))
+
+    svc.ready(f"decider ready: cell {cell.name}, policy {core.policy}, law {core.law}, approach {core.approach}, "
+              f"deadline {core.deadline_s:g} s, robots {', '.join(core.robots)}")
+    svc.run(turn, lambda: svc.warn(svc.refusals.summary()))
     return 0
 
 

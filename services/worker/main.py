@@ -10,8 +10,8 @@ from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import JointState, ObstaclePose, decode
 from services.common.cell import CellError
-from services.common.loglimit import Refusals
-from services.common.zenoh_io import Inbox, Outbox, add_zenoh_arguments, warn, instance_id, liveliness_token, open_session, stop_flag
+from services.common.service import Service
+from services.common.zenoh_io import add_zenoh_arguments, instance_id
 
 JOINTS, POSE = 0, 1
 
@@ -44,77 +44,60 @@ def run(args) -> int:
         if session is not None:
             session.close()
         return 2
-    session = session or open_session(args)
-    stop = stop_flag()
-    inbox = Inbox(session)
-    inbox.subscribe(keys.all_joints(cell.name), JOINTS)
-    inbox.subscribe(keys.all_obstacle_poses(cell.name), POSE)
-    out = Outbox(session)
-    token = liveliness_token(session, keys.alive(cell.name, "worker", f"{args.robot}-{worker.shard}-{instance_id()}"))
-    key = keys.distance(cell.name, args.robot, worker.shard)
-    refusals = Refusals(f"worker {args.robot}/{worker.shard}")
-
-    def refuse(kind: str, where: str, problem: str) -> None:
-        line = refusals.refuse(kind, where, problem, time.monotonic_ns())
-        if line:
-            warn(line)
+    svc = Service("worker", args, session=session, refusals=f"worker {args.robot}/{worker.shard}")
 
     def take(tag, sample) -> None:
         where = str(sample.key_expr)
         try:
             k = keys.parse(where)
         except ProtocolError as exc:
-            return refuse("key", where, str(exc))
+            return svc.refuse("key", where, str(exc))
         try:
             if tag == JOINTS:
                 msg = decode(sample.payload.to_bytes(), JointState)
                 if msg.robot != k.robot:
-                    return refuse("key", where, f"joints of {msg.robot!r} on the key of {k.robot!r}")
+                    return svc.refuse("key", where, f"joints of {msg.robot!r} on the key of {k.robot!r}")
                 why = worker.on_joints(msg, time.monotonic_ns())
             else:
                 msg = decode(sample.payload.to_bytes(), ObstaclePose)
                 if msg.obstacle != k.obstacle:
-                    return refuse("key", where, f"pose of {msg.obstacle!r} on the key of {k.obstacle!r}")
+                    return svc.refuse("key", where, f"pose of {msg.obstacle!r} on the key of {k.obstacle!r}")
                 why = worker.on_obstacle(msg, time.time_ns())
         except ProtocolError as exc:
-            return refuse("malformed", where, str(exc))
+            return svc.refuse("malformed", where, str(exc))
         if why:
-            refuse(worker.state.last_refusal, where, why)
+            svc.refuse(worker.state.last_refusal, where, why)
+
+    svc.subscribe(keys.all_joints(cell.name), lambda s: take(JOINTS, s))
+    svc.subscribe(keys.all_obstacle_poses(cell.name), lambda s: take(POSE, s))
+    svc.alive(cell.name, f"{args.robot}-{worker.shard}-{instance_id()}")
+    key = keys.distance(cell.name, args.robot, worker.shard)
 
     worker.warm_up()
-    print(f"worker {args.robot} shard {worker.shard} ready: {len(worker.links)} links", flush=True)
+    svc.ready(f"worker {args.robot} shard {worker.shard} ready: {len(worker.links)} links")
     reports = inexact = 0
     held: deque[tuple[int, int]] = deque(maxlen=20_000)  # (own joints received -> report published, compute), the latest
-    try:
-        wait = 0.2
-        while not stop.is_set():
-            item = inbox.get(wait)
-            # Take everything queued, then compute only the newest cycle: never a backlog.
-            while item is not None:
-                take(*item)
-                item = inbox.get_nowait()
-            now = time.monotonic_ns()
-            if worker.ready(now):
-                t_in = worker.state.own_arrival_ns
-                rep = worker.compute(time.perf_counter_ns)
-                out.put(key, rep)
-                reports += 1
-                inexact += not rep.exact
-                held.append((time.monotonic_ns() - t_in, rep.compute_ns))
-                wait = 0.2
-            elif worker.ready(None):
-                wait = max(worker.wait_left_ns(now) / 1e9, 0.0001)  # waiting for the other robots' joints
-            else:
-                wait = 0.2
-    finally:
-        warn(refusals.summary())  # before the teardown, which may end this process
-        from services.common.zenoh_io import shutdown_watchdog
+    wait = 0.2
 
-        with shutdown_watchdog("worker"):
-            inbox.close()
-            out.close()
-            token.undeclare()
-            session.close()
+    def turn() -> None:
+        nonlocal reports, inexact, wait
+        # Take everything queued, then compute only the newest cycle: never a backlog.
+        svc.take(wait)
+        now = time.monotonic_ns()
+        if worker.ready(now):
+            t_in = worker.state.own_arrival_ns
+            rep = worker.compute(time.perf_counter_ns)
+            svc.out.put(key, rep)
+            reports += 1
+            inexact += not rep.exact
+            held.append((time.monotonic_ns() - t_in, rep.compute_ns))
+            wait = 0.2
+        elif worker.ready(None):
+            wait = max(worker.wait_left_ns(now) / 1e9, 0.0001)  # waiting for the other robots' joints
+        else:
+            wait = 0.2
+
+    svc.run(turn, lambda: svc.warn(svc.refusals.summary()))  # the summary before the teardown, which may end this process
     timing = ""
     if held:
         import numpy as np
@@ -123,5 +106,5 @@ def run(args) -> int:
         timing = (f"; in the worker p50 {np.median(a[:, 0]):.2f} ms p99 {np.percentile(a[:, 0], 99):.2f} ms"
                   f" (compute p50 {np.median(a[:, 1]):.2f} ms)")
     print(f"worker {args.robot}/{worker.shard}: {reports} reports ({inexact} ended on a bound, budget "
-          f"{worker.budget_ns / 1e6:.2f} ms), {refusals.total} inputs refused{timing}", flush=True)
+          f"{worker.budget_ns / 1e6:.2f} ms), {svc.refusals.total} inputs refused{timing}", flush=True)
     return 0
