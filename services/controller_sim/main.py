@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import selectors
-import signal
 import sys
 import time
 
@@ -43,7 +42,7 @@ def _log(msg: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from protocol import keys
     from services.common.cell import CellError, load_cell
-    from services.common.zenoh_io import Outbox, instance_id, open_session
+    from services.common.service import Service
     from services.controller_sim.core import ControllerSim
     from services.controller_sim.server import LineServer
 
@@ -56,28 +55,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: --port {args.port} is not a TCP port", file=sys.stderr, flush=True)
         return 2
 
-    # Stamps cross processes, so the clock is wall time; it advances with the monotonic clock
-    # so that a wall-clock step cannot make the simulation jump.
-    wall0, mono0 = time.time_ns(), time.monotonic_ns()
-
-    def clock() -> int:
-        return wall0 + time.monotonic_ns() - mono0
-
     sim = ControllerSim(cell, tick_hz=args.tick_hz, ramp=args.override_ramp, start_held=args.start == "hold")
     # select() takes microsecond timeouts; epoll's are milliseconds, too coarse for a 2 ms tick.
     sel = selectors.SelectSelector()
     server = LineServer(sel, sim.handle_line, _log)
-    session = open_session(args)
-    out = Outbox(session)
-    token = session.liveliness().declare_token(keys.alive(cell.name, "sim", instance_id()))
+    svc = Service("sim", args)
+    clock = svc.clock
+    svc.alive(cell.name)
     truth_key = keys.sim_truth(cell.name)
     pose_keys = {o.id: keys.obstacle_pose(cell.name, o.id) for o in sim.dynamic}
     play_obstacles = bool(pose_keys) and not args.no_obstacles
     pose_period = int(1e9 / args.obstacle_hz)
-
-    stop = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.append(True))
 
     # Listen only once everything else is up: a client connecting earlier would wait unanswered
     # and could time out (a gateway reconnecting to a restarted controller does exactly that).
@@ -85,48 +73,39 @@ def run(args: argparse.Namespace) -> int:
         host, port = server.listen(args.host, args.port)
     except OSError as exc:
         print(f"error: sim cannot listen on {args.host}:{args.port}: {exc.strerror or exc}", file=sys.stderr, flush=True)
-        token.undeclare()
-        session.close()
+        svc.close()
         return 1
     now = clock()
     sim.start_ns = sim.time_ns = now
     next_pose = now
-    print(f"sim listening on {host}:{port}", flush=True)
-    try:
-        while not stop:
-            now = clock()
-            n = 0
-            while sim.due(now):
-                sim.step()
-                if args.truth:
-                    out.put(truth_key, sim.truth(), block=True)
-                n += 1
-                if n >= MAX_CATCH_UP:
-                    _log(f"sim stalled for {(now - sim.time_ns) / 1e6:.0f} ms: robots paused, ticks skipped")
-                    sim.resync(now)
-                    break
-            if play_obstacles and now >= next_pose:
-                for pose in sim.obstacle_poses(now):
-                    out.put(pose_keys[pose.obstacle], pose)
-                next_pose += pose_period
-                if next_pose <= now:
-                    next_pose = now + pose_period
-            wake = sim.next_tick_ns
-            if play_obstacles:
-                wake = min(wake, next_pose)
-            timeout = min(max(wake - clock(), 0) / 1e9, 0.05)
-            for key, mask in sel.select(timeout):
-                key.data.on_event(key, mask)
-            server.expire(time.monotonic())
-    finally:
-        from services.common.zenoh_io import shutdown_watchdog
 
-        with shutdown_watchdog("sim"):
-            server.close()
-            try:
-                token.undeclare()
-            except Exception:
-                pass
-            out.close()
-            session.close()
+    def turn() -> None:
+        nonlocal next_pose
+        now = clock()
+        n = 0
+        while sim.due(now):
+            sim.step()
+            if args.truth:
+                svc.out.put(truth_key, sim.truth(), block=True)
+            n += 1
+            if n >= MAX_CATCH_UP:
+                _log(f"sim stalled for {(now - sim.time_ns) / 1e6:.0f} ms: robots paused, ticks skipped")
+                sim.resync(now)
+                break
+        if play_obstacles and now >= next_pose:
+            for pose in sim.obstacle_poses(now):
+                svc.out.put(pose_keys[pose.obstacle], pose)
+            next_pose += pose_period
+            if next_pose <= now:
+                next_pose = now + pose_period
+        wake = sim.next_tick_ns
+        if play_obstacles:
+            wake = min(wake, next_pose)
+        timeout = min(max(wake - clock(), 0) / 1e9, 0.05)
+        for key, mask in sel.select(timeout):
+            key.data.on_event(key, mask)
+        server.expire(time.monotonic())
+
+    svc.ready(f"sim listening on {host}:{port}")
+    svc.run(turn, server.close)
     return 0

@@ -36,8 +36,6 @@ def _err(msg: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from services.common.cell import CellError
-    from services.common.zenoh_io import open_session
-
     from services.common.cellshare import service_cell
 
     try:
@@ -47,8 +45,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     import foxglove
 
-    from protocol import keys
-    from services.common.zenoh_io import Inbox, instance_id, liveliness_token, shutdown_watchdog, stop_flag
+    from services.common.service import Service
     from services.foxglove.core import MESSAGE_ENCODING, SCHEMA_ENCODING, Bridge
 
     bridge = Bridge(cell)
@@ -71,39 +68,30 @@ def run(args: argparse.Namespace) -> int:
     channels = {t.topic: foxglove.Channel(t.topic, schema=foxglove.Schema(name=t.schema_name, encoding=SCHEMA_ENCODING, data=t.schema),
                                           message_encoding=MESSAGE_ENCODING, context=ctx)
                 for t in bridge.topics.values()}
-    if session is None:
-        session = open_session(args)
-    inbox = Inbox(session)
+    svc = Service("foxglove", args, session=session)
+    count = {"sent": 0}
+
+    def on_sample(s) -> None:
+        for out in bridge.on_sample(str(s.key_expr), s.payload.to_bytes()):
+            channels[out.topic].log(out.data, log_time=out.log_ns)
+            count["sent"] += 1
+
     for expr in bridge.subscriptions():
-        inbox.subscribe(expr, None)
-    token = liveliness_token(session, keys.alive(cell.name, "foxglove", instance_id()))
-    stop = stop_flag()
-    print(f"foxglove bridge ready: ws://{args.host}:{server.port} for cell {cell.name} ({len(channels)} topics)", flush=True)
-    sent = 0
-    try:
-        while not stop.is_set():
-            if wanted.is_set():
-                wanted.clear()
-                out = bridge.scene(time.time_ns())
-                channels[out.topic].log(out.data, log_time=out.log_ns)
-            item = inbox.get(WAIT_S)
-            n = 0
-            while item is not None:
-                _, s = item
-                for out in bridge.on_sample(str(s.key_expr), s.payload.to_bytes()):
-                    channels[out.topic].log(out.data, log_time=out.log_ns)
-                    sent += 1
-                n += 1
-                item = inbox.get_nowait() if n < BATCH else None
-    finally:
+        svc.subscribe(expr, on_sample)
+    svc.alive(cell.name)
+
+    def turn() -> None:
+        if wanted.is_set():
+            wanted.clear()
+            out = bridge.scene(time.time_ns())
+            channels[out.topic].log(out.data, log_time=out.log_ns)
+        svc.take(WAIT_S, BATCH)
+
+    def finish() -> None:
         server.stop()
-        print(f"foxglove bridge stopped: {sent} messages sent, {bridge.rejected} samples refused, "
+        print(f"foxglove bridge stopped: {count['sent']} messages sent, {bridge.rejected} samples refused, "
               f"{bridge.bodies.skipped} cycles not posed", flush=True)
-        with shutdown_watchdog("foxglove"):
-            try:
-                token.undeclare()
-            except Exception:
-                pass
-            inbox.close()
-            session.close()
+
+    svc.ready(f"foxglove bridge ready: ws://{args.host}:{server.port} for cell {cell.name} ({len(channels)} topics)")
+    svc.run(turn, finish)
     return 0

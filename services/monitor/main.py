@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import signal
 import sys
 import time
 
@@ -69,26 +68,18 @@ def run(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from services.common.zenoh_io import open_session
+    from services.common.service import Service
     from services.monitor.core import MonitorState, render
-
-    wall0, mono0 = time.time_ns(), time.monotonic_ns()
-
-    def clock() -> int:
-        return wall0 + time.monotonic_ns() - mono0
 
     tty = sys.stdout.isatty() and not args.once
     interval = args.interval or (0.25 if tty else 1.0)
     state = MonitorState(name, robots)
-    session = open_session(args)
+    svc = Service("monitor", args)
+    clock = svc.clock
     fifo = zenoh.handlers.FifoChannel
-    sub = session.declare_subscriber(keys.everything(name), fifo(65536))
-    live = session.liveliness().declare_subscriber(keys.all_alive(name), fifo(1024), history=True)
+    sub = svc.hold(svc.session.declare_subscriber(keys.everything(name), fifo(65536)))
+    live = svc.hold(svc.session.liveliness().declare_subscriber(keys.all_alive(name), fifo(1024), history=True))
     put = zenoh.SampleKind.PUT
-
-    stop: list[int] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, _frame: stop.append(signum))
 
     def drain() -> int:
         n = 0
@@ -114,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.once:
             end = time.monotonic() + args.window
-            while not stop and time.monotonic() < end:
+            while not svc.stop.is_set() and time.monotonic() < end:
                 if drain() == 0:
                     time.sleep(IDLE_S)
             drain()
@@ -122,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
             v = state.view(clock())
             return 0 if (v.received or v.alive) else 1
         next_draw = 0.0
-        while not stop:
+        while not svc.stop.is_set():
             n = drain()
             if time.monotonic() >= next_draw:
                 lines = snapshot()
@@ -138,13 +129,5 @@ def run(args: argparse.Namespace) -> int:
     except BrokenPipeError:  # `cellguard monitor | head`
         pass
     finally:
-        from services.common.zenoh_io import shutdown_watchdog
-
-        with shutdown_watchdog("monitor"):
-            for entity in (live, sub):
-                try:
-                    entity.undeclare()
-                except Exception:
-                    pass
-            session.close()
+        svc.close()
     return 0

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import socket
 import sys
 import time
@@ -47,17 +46,12 @@ def _kib(s: str) -> int:
     return int(s)
 
 
-def _log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from protocol import keys
     from services.common.cell import CellError, load_cell
-    from services.common.zenoh_io import instance_id, open_session
-    from services.common.loglimit import LogLimiter
+    from services.common.service import Service
     from services.recorder.core import TraceWriter, make_provenance
 
     try:
@@ -74,18 +68,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: cannot write {out_path}: folder {parent} does not exist", file=sys.stderr, flush=True)
         return 2
 
-    # Stamps cross processes (wall clock); log times follow the monotonic clock so they never go back.
-    wall0, mono0 = time.time_ns(), time.monotonic_ns()
-
-    def clock() -> int:
-        return wall0 + time.monotonic_ns() - mono0
-
+    # Log times follow the shell's clock (wall time advancing with the monotonic clock), so they never go back.
+    svc = Service("recorder", args)
+    clock = svc.clock
     prov = make_provenance(cell, sys.argv, socket.gethostname(), clock())
-    session = open_session(args)
     try:
         f = open(out_path, "wb" if args.force else "xb")
     except OSError as exc:
-        session.close()
+        svc.close()
         print(f"error: cannot write {out_path}: {exc.strerror or exc}", file=sys.stderr, flush=True)
         return 1
 
@@ -96,28 +86,21 @@ def run(args: argparse.Namespace) -> int:
         tw.add_provenance(prov, clock())
         tw.add_bodies(clock())
     except OSError as exc:
-        session.close()
+        svc.close()
         print(f"error: cannot write {out_path}: {exc.strerror or exc}", file=sys.stderr, flush=True)
         return 1
     fifo = zenoh.handlers.FifoChannel
-    sub = session.declare_subscriber(keys.everything(cell.name), fifo(QUEUE))
-    live = session.liveliness().declare_subscriber(keys.all_alive(cell.name), fifo(1024), history=True)
-    token = session.liveliness().declare_token(keys.alive(cell.name, "recorder", instance_id()))
-    limiter = LogLimiter()
+    sub = svc.hold(svc.session.declare_subscriber(keys.everything(cell.name), fifo(QUEUE)))
+    live = svc.hold(svc.session.liveliness().declare_subscriber(keys.all_alive(cell.name), fifo(1024), history=True))
+    svc.alive(cell.name)
     put = zenoh.SampleKind.PUT
-
-    stop: list[int] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, _frame: stop.append(signum))
 
     def take(s) -> None:
         now = clock()
         payload = s.payload.to_bytes() if s.kind == put else b""
         problem = tw.write(str(s.key_expr), payload, now, str(s.encoding))
         if problem:
-            msg = limiter.line("bad", f"recorder: recorded raw: {problem}", now)
-            if msg:
-                _log(msg)
+            svc.log("bad", f"recorder: recorded raw: {problem}", now)
 
     def drain(limit: int) -> int:
         n = 0
@@ -135,10 +118,10 @@ def run(args: argparse.Namespace) -> int:
         return n
 
     started = clock()
-    print(f"recorder ready: {keys.everything(cell.name)} -> {out_path}", flush=True)
+    svc.ready(f"recorder ready: {keys.everything(cell.name)} -> {out_path}")
     failure = None
     try:
-        while not stop:
+        while not svc.stop.is_set():
             n = drain(BATCH)
             tw.tick(clock())
             if n == 0:
@@ -150,11 +133,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:  # full disk, lost mount: what was flushed stays readable
         failure = exc
     finally:
-        for entity in (token, live, sub):
-            try:
-                entity.undeclare()
-            except Exception:
-                pass
+        svc.undeclare()
         now = clock()
         if failure is None:
             try:
@@ -171,8 +150,5 @@ def run(args: argparse.Namespace) -> int:
               f"it reads back up to the last flush with services.recorder.core.read_messages", file=sys.stderr, flush=True)
     else:
         print(f"recorder: {tw.summary_line()} in {secs:.1f} s -> {out_path}", flush=True)
-    from services.common.zenoh_io import shutdown_watchdog
-
-    with shutdown_watchdog("recorder"):  # the file is complete: only the Zenoh teardown is left
-        session.close()
+    svc.close()  # the file is complete: only the Zenoh teardown is left
     return 1 if failure is not None else 0

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import time
 
@@ -73,8 +72,7 @@ def run(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from protocol import keys
-    from services.common.zenoh_io import instance_id, open_session
+    from services.common.service import Service
     from services.recorder.core import TraceError, read_channels, read_messages
     from services.replay.core import Pacer, Selection, Tally, channel_encoding, channel_kind, parse_replace
 
@@ -97,25 +95,26 @@ def run(args: argparse.Namespace) -> int:
         _err(f"error: {args.file}: {exc}")
         return 2
 
-    session = open_session(args)
-    cells = sorted({k.cell for k in map(_parsed, (c.topic for c in channels.values())) if k is not None})
-    tokens = [session.liveliness().declare_token(keys.alive(c, "replay", instance_id())) for c in cells]
+    svc = Service("replay", args)
+    stop = svc.stop
+    for c in sorted({k.cell for k in map(_parsed, (c.topic for c in channels.values())) if k is not None}):
+        svc.alive(c)
     # BLOCK: a replay at speed 0 outruns the transport; waiting beats dropping recorded data.
     block = zenoh.CongestionControl.BLOCK
     pubs = {}
-    for ch in channels.values():
-        if ch.topic in pubs or not sel.keep(ch.topic, channel_kind(ch.topic, ch.metadata)):
-            continue
-        enc = channel_encoding(ch.message_encoding, ch.metadata)
-        pubs[ch.topic] = session.declare_publisher(ch.topic, encoding=zenoh.Encoding(enc), congestion_control=block)
 
-    stop: list[int] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, _frame: stop.append(signum))
+    def publisher(ch):
+        enc = channel_encoding(ch.message_encoding, ch.metadata)
+        pubs[ch.topic] = svc.hold(svc.session.declare_publisher(ch.topic, encoding=zenoh.Encoding(enc), congestion_control=block))
+        return pubs[ch.topic]
+
+    for ch in channels.values():
+        if ch.topic not in pubs and sel.keep(ch.topic, channel_kind(ch.topic, ch.metadata)):
+            publisher(ch)
 
     if pubs and args.wait > 0:
         end = time.monotonic() + args.wait
-        while not stop and time.monotonic() < end and not any(p.matching_status.matching for p in pubs.values()):
+        while not stop.is_set() and time.monotonic() < end and not any(p.matching_status.matching for p in pubs.values()):
             time.sleep(0.01)
 
     pacer = Pacer(args.speed)
@@ -123,23 +122,21 @@ def run(args: argparse.Namespace) -> int:
     started = time.monotonic()
     try:
         for _schema, ch, msg in read_messages(args.file):
-            if stop:
+            if stop.is_set():
                 break
             pub = pubs.get(ch.topic)
             if pub is None:
                 if not sel.keep(ch.topic, channel_kind(ch.topic, ch.metadata)):
                     tally.add(msg.log_time, False)
                     continue
-                # a channel the pre-scan did not list (a file still being written)
-                enc = channel_encoding(ch.message_encoding, ch.metadata)
-                pub = pubs[ch.topic] = session.declare_publisher(ch.topic, encoding=zenoh.Encoding(enc), congestion_control=block)
+                pub = publisher(ch)  # a channel the pre-scan did not list (a file still being written)
             due = pacer.due_ns(msg.log_time, time.monotonic_ns())
-            while not stop:
+            while not stop.is_set():
                 wait = (due - time.monotonic_ns()) / 1e9
                 if wait <= 0:
                     break
                 time.sleep(min(wait, SLEEP_MAX_S))
-            if stop:
+            if stop.is_set():
                 break
             pub.put(msg.data)
             tally.add(msg.log_time, True)
@@ -149,16 +146,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if tally.sent:
             time.sleep(LINGER_S)
-        from services.common.zenoh_io import shutdown_watchdog
-
-        with shutdown_watchdog("replay"):
-            for p in [*pubs.values(), *tokens]:
-                try:
-                    p.undeclare()
-                except Exception:
-                    pass
-            session.close()
-    how = " (stopped)" if stop else ""
+        svc.close()
+    how = " (stopped)" if stop.is_set() else ""
     print(f"replay: {tally.sent} messages in {time.monotonic() - started:.2f} s, recorded span {tally.span_s:.2f} s, "
           f"{tally.left_out} left out{how}", flush=True)
     return 0

@@ -44,8 +44,6 @@ def run(args: argparse.Namespace) -> int:
             _err(f"error: ROS_DOMAIN_ID: {exc}")
             return 2
     from services.common.cell import CellError
-    from services.common.zenoh_io import open_session
-
     from services.common.cellshare import service_cell
 
     session = None
@@ -61,65 +59,49 @@ def run(args: argparse.Namespace) -> int:
         return 2
     import zenoh
 
-    from protocol import keys
-    from services.common.zenoh_io import Inbox, Outbox, instance_id, liveliness_token, shutdown_watchdog, stop_flag
+    from services.common.service import Service
+    from services.common.zenoh_io import instance_id, liveliness_token
     from services.ros2 import rmw_zenoh as rz
 
-    if session is None:
-        session = open_session(args)
+    svc = Service("ros2", args, session=session)
+    session = svc.session
     zid = str(session.info.zid())
     node = f"cellguard_{rz.ros_name(cell.name)}"
     namespace = "/"
-    entities = [liveliness_token(session, rz.node_token(domain, zid, 0, namespace, node))]
+    svc.hold(liveliness_token(session, rz.node_token(domain, zid, 0, namespace, node)))
     cdr = zenoh.Encoding(rz.CDR_ENCODING)
     pubs: dict[str, list] = {}  # topic -> [publisher, gid, next sequence number]
     for i, t in enumerate(bridge.published, start=1):
         h = bridge.type_hash(t.ros_type)
         token = rz.endpoint_token(domain, zid, 0, i, rz.PUBLISHER, namespace, node, t.name, t.ros_type, h)
-        entities.append(liveliness_token(session, token))
-        pubs[t.name] = [session.declare_publisher(rz.topic_key(domain, t.name, t.ros_type, h), encoding=cdr), rz.gid(token), 1]
-    inbox = Inbox(session)
+        svc.hold(liveliness_token(session, token))
+        pubs[t.name] = [svc.hold(session.declare_publisher(rz.topic_key(domain, t.name, t.ros_type, h), encoding=cdr)), rz.gid(token), 1]
+    count = {"sent": 0, "resumed": 0}
+    source = f"cellguard-ros2@{instance_id()}"
+
+    def on_sample(s) -> None:
+        for o in bridge.on_sample(str(s.key_expr), s.payload.to_bytes()):
+            pub = pubs[o.topic]
+            pub[0].put(o.cdr, attachment=rz.attachment(pub[2], o.stamp_ns, pub[1]))
+            pub[2] += 1
+            count["sent"] += 1
+
+    def on_resume(topic, s) -> None:
+        req = bridge.on_resume(topic, s.payload.to_bytes(), time.time_ns(), source)
+        if req is not None:
+            svc.out.put(*req)
+            count["resumed"] += 1
+
     for expr in bridge.subscriptions():
-        inbox.subscribe(expr, None)
+        svc.subscribe(expr, on_sample)
     for i, t in enumerate(bridge.subscribed, start=len(bridge.published) + 1):
         h = bridge.type_hash(t.ros_type)
-        entities.append(liveliness_token(session, rz.endpoint_token(domain, zid, 0, i, rz.SUBSCRIPTION, namespace, node, t.name,
-                                                                    t.ros_type, h)))
-        inbox.subscribe(rz.topic_key(domain, t.name, t.ros_type, h), t.name)
-    entities.append(liveliness_token(session, keys.alive(cell.name, "ros2", instance_id())))
-    out = Outbox(session)
-    source = f"cellguard-ros2@{instance_id()}"
-    stop = stop_flag()
-    print(f"ros2 bridge ready: domain {domain}, node {namespace}{node}, {len(bridge.published)} topics under {bridge.prefix}", flush=True)
-    sent = resumed = 0
-    try:
-        while not stop.is_set():
-            item = inbox.get(WAIT_S)
-            n = 0
-            while item is not None:
-                topic, s = item
-                if topic is None:
-                    for o in bridge.on_sample(str(s.key_expr), s.payload.to_bytes()):
-                        pub = pubs[o.topic]
-                        pub[0].put(o.cdr, attachment=rz.attachment(pub[2], o.stamp_ns, pub[1]))
-                        pub[2] += 1
-                        sent += 1
-                else:
-                    req = bridge.on_resume(topic, s.payload.to_bytes(), time.time_ns(), source)
-                    if req is not None:
-                        out.put(*req)
-                        resumed += 1
-                n += 1
-                item = inbox.get_nowait() if n < BATCH else None
-    finally:
-        print(f"ros2 bridge stopped: {sent} messages published, {resumed} resume requests, {bridge.rejected} samples refused", flush=True)
-        with shutdown_watchdog("ros2"):
-            inbox.close()
-            out.close()
-            for e in [*entities, *(p[0] for p in pubs.values())]:
-                try:
-                    e.undeclare()
-                except Exception:
-                    pass
-            session.close()
+        svc.hold(liveliness_token(session, rz.endpoint_token(domain, zid, 0, i, rz.SUBSCRIPTION, namespace, node, t.name,
+                                                             t.ros_type, h)))
+        svc.subscribe(rz.topic_key(domain, t.name, t.ros_type, h), lambda s, topic=t.name: on_resume(topic, s))
+    svc.alive(cell.name)
+    svc.ready(f"ros2 bridge ready: domain {domain}, node {namespace}{node}, {len(bridge.published)} topics under {bridge.prefix}")
+    svc.run(lambda: svc.take(WAIT_S, BATCH),
+            lambda: print(f"ros2 bridge stopped: {count['sent']} messages published, {count['resumed']} resume requests, "
+                          f"{bridge.rejected} samples refused", flush=True))
     return 0
