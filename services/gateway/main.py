@@ -202,7 +202,8 @@ class Shell:
             followed = core.decider
             rej = core.offer(key_expr, payload, now)
             if core.decider != followed:
-                self.svc.warn(f"gateway follows decider {core.decider or '(unnamed)'}" + (f" ({followed} went silent)" if followed is not None else ""))
+                was = f" ({followed} went silent)" if followed is not None else ""
+                self.svc.warn(f"gateway follows decider {core.decider or '(unnamed)'}{was}")
             if rej is not None:
                 self.svc.log("reject-" + rej.kind, f"gateway rejected an override ({rej.kind}): {rej.message}", now)
         if self.link.state == self.link.UP:
