@@ -440,13 +440,12 @@ def test_a_restarted_gateway_counting_cycles_from_zero_is_not_stale(cell):
 
 def test_no_input_within_the_deadline_holds_every_robot(cell):
     dec = Decider(cell, start_value=1.0, start_ns=T0)
-    D = dec.deadline_ns
-    assert D == 50 * MS  # the cell's default policy.deadline_s
-    assert dec.tick(T0 + D) == []  # never heard of: nothing to bound, held at the deadline
-    out = dec.tick(T0 + D + MS)
+    assert dec.deadline_ns == 20 * MS
+    assert dec.tick(T0 + 20 * MS) == []
+    out = dec.tick(T0 + 21 * MS)
     assert [(o.robot, o.hold, o.reason, o.value, o.cycle) for o in out] == [("ur5", True, "deadline", 0.0, 0), ("ur10", True, "deadline", 0.0, 0)]
-    assert dec.tick(T0 + D + 10 * MS) == []  # once per deadline, not every tick
-    assert len(dec.tick(T0 + 2 * D + 2 * MS)) == 2
+    assert dec.tick(T0 + 30 * MS) == []  # once per deadline, not every tick
+    assert len(dec.tick(T0 + 42 * MS)) == 2
 
 
 def test_deadline_after_data_carries_the_last_cycle_and_never_raises(cell):
@@ -454,14 +453,10 @@ def test_deadline_after_data_carries_the_last_cycle_and_never_raises(cell):
     m = closest(0.3, 0.2, cycle=7)
     v = dec.on_closest(m, m.stamp_ns + LAT)[0].value
     t = m.stamp_ns + LAT
-    D = dec.deadline_ns
-    # no max_speed on the data: nothing bounds the motion since, so the first late cycle holds
-    (o,) = dec.tick(t + dec.late_ns + 1)
-    assert (o.robot, o.cycle, o.hold, o.reason) == ("ur5", 7, True, "late")
-    assert dec.tick(t + D) == []
-    (o,) = dec.tick(t + D + MS)[:1]
-    assert (o.robot, o.cycle, o.hold, o.reason) == ("ur5", 7, True, "deadline") and o.distance <= 0.3
-    m2 = closest(0.3, 0.0, cycle=8, stamp_ns=t + D + 10 * MS)
+    assert dec.tick(t + 20 * MS) == []
+    (o,) = dec.tick(t + 21 * MS)[:1]
+    assert (o.robot, o.cycle, o.hold, o.reason, o.distance) == ("ur5", 7, True, "deadline", 0.3)
+    m2 = closest(0.3, 0.0, cycle=8, stamp_ns=t + 30 * MS)
     o = dec.on_closest(m2, m2.stamp_ns + LAT)[0]
     assert not o.hold and o.value == RESTART_VALUE < v
 

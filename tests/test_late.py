@@ -153,18 +153,21 @@ def test_late_bound_in_the_zone_slows_and_never_speeds_up(cell):
     dec = _fed(cell, d5=0.30, d10=0.9, v5=1.0, v10=1.0)
     values, held = [dec.state("ur5").value], []
     t = T0 + MS + dec.late_ns + 1
-    while t < T0 + MS + dec.deadline_ns:
+    while t <= T0 + MS + dec.late_deadline_ns + 1:
         for o in dec.tick(t):
             if o.robot == "ur5":
-                assert o.reason == "late" and o.distance < 0.30
-                (held if o.hold else values).append(o.value)
+                if o.hold:
+                    assert o.reason in ("late", "deadline") and o.value == 0.0
+                    held.append(o)
+                else:
+                    assert o.reason == "late" and o.distance < 0.30
+                    values.append(o.value)
         t += MS
-    # slowed on the bound, never faster; held once the bound (here of its own links, from the self horizon) reaches d_min
+    # slowed on the bound, never faster; held once the bound (here of its own links, from the self horizon)
+    # reaches d_min, or at the deadline
     assert len(values) > 5 and values[-1] < values[0]
     assert all(b <= a for a, b in zip(values, values[1:]))
-    assert all(v == 0.0 for v in held)
-    (o,) = [o for o in dec.tick(T0 + MS + dec.deadline_ns + 1) if o.robot == "ur5"]
-    assert (o.reason, o.hold) == ("deadline", True)  # missing past the deadline: held
+    assert held and held[0].reason == "late"
 
 
 def test_late_bound_reaching_d_min_holds_and_good_data_releases_low(cell):
@@ -182,20 +185,20 @@ def test_incomplete_data_within_the_deadline_is_decided_on_the_bound(cell):
     (o,) = dec.on_closest(inc, T0 + 5 * MS + dec.late_ns)
     assert (o.reason, o.hold, o.cycle) == ("incomplete", False, 2) and 0.0 < o.distance < 0.35 and o.value <= v0
     inc = _closest("ur5", 0.0, cycle=3, stamp_ns=T0 + 8 * MS, complete=False)
-    (o,) = dec.on_closest(inc, T0 + MS + dec.deadline_ns + 1)
-    assert (o.reason, o.hold) == ("incomplete", True)  # the last good data is older than the deadline
+    (o,) = dec.on_closest(inc, T0 + MS + dec.late_deadline_ns + 1)
+    assert (o.reason, o.hold) == ("incomplete", True)  # the last good data is older than the late deadline
 
 
-def test_unknown_speeds_give_no_bound(cell):
-    dec = _fed(cell, d5=0.9, d10=0.9, v5=None)
-    out = {o.robot: o for o in dec.tick(T0 + MS + dec.late_ns + 1)}
-    assert (out["ur5"].reason, out["ur5"].hold) == ("late", True)
-    # the other robot's own bound needs ur5's speed too: unknown, so it holds as well
-    assert out["ur10"].hold
-    dec = Decider(cell, "constant", "linear", start_value=1.0)
-    dec.on_closest(_closest("ur5", 0.9, cycle=1, stamp_ns=T0), T0 + MS)  # ur10 never heard of
-    (o,) = [o for o in dec.tick(T0 + MS + dec.late_ns + 1) if o.robot == "ur5"]
-    assert o.hold
+def test_unknown_speeds_give_no_bound_and_the_deadline_holds(cell):
+    """Data without max_speed (an older worker), or a robot never heard of: no bound, held at the deadline as before."""
+    for dec in (_fed(cell, d5=0.9, d10=0.9, v5=None), Decider(cell, "constant", "linear", start_value=1.0)):
+        if not dec.state("ur5").cycle:
+            dec.on_closest(_closest("ur5", 0.9, cycle=1, stamp_ns=T0), T0 + MS)  # ur10 never heard of
+        assert dec.tick(T0 + MS + dec.deadline_ns) == []
+        out = {o.robot: o for o in dec.tick(T0 + MS + dec.deadline_ns + 1)}
+        assert (out["ur5"].reason, out["ur5"].hold) == ("deadline", True)
+        inc = _closest("ur5", 0.0, cycle=5, stamp_ns=T0 + 20 * MS, complete=False)
+        assert dec.on_closest(inc, T0 + 22 * MS)[0].hold
 
 
 def test_late_decisions_replay_bit_identically(cell):

@@ -119,7 +119,8 @@ class PolicySpec:
     cushion: float = 0.02
     hysteresis: float = 0.02
     auto_resume: bool = True
-    deadline_s: float = 0.05  # no good Closest for this long: HOLD; before, late data is decided on the motion bound
+    deadline_s: float = 0.02  # no Closest for this long (and no motion bound): HOLD
+    late_deadline_s: float = 0.05  # with a motion bound, late data is decided on it until its good data is this old
     # A robot's own links against each other: hold at self_d_min, slow inside self_d_max. A
     # robot's links pass each other closely by design (a wrist folds within centimetres of its
     # forearm), so the zone for self-collision is far smaller than the one for other objects.

@@ -251,6 +251,9 @@ class Decider:
         self._robots = {r.id: _Robot(r.id, r.brake_decel, r.brake_jerk, v0, d_max=self.spec.d_max) for r in cell.robots}
         self.period_ns = int(round(self.period_s * _NS))
         self.late_ns = int(round(LATE_CYCLES * self.period_s * _NS))
+        # with a motion bound, late data is decided on it this long (at least the deadline) before a HOLD
+        self.late_deadline_s = max(cell.policy.late_deadline_s, self.deadline_s)
+        self.late_deadline_ns = int(round(self.late_deadline_s * _NS))
         self.obstacle_speed = max(obstacle_speeds(cell).values(), default=0.0)
         self.start_ns = start_ns
         self._resumes: deque[tuple[str, str, int]] = deque(maxlen=_RESUME_MEMORY)
@@ -407,18 +410,20 @@ class Decider:
 
     def tick(self, now_ns: int) -> list[Override]:
         """Deadline checks at decider time now_ns: a HOLD "deadline" for every robot silent for longer than the deadline,
-        repeated once per deadline; before that, a robot silent for LATE_CYCLES cycles is decided on the motion
-        bound ("late", once a cycle, see late_bound)."""
+        repeated once per deadline. A robot with a motion bound (its own and every other speed known) that is
+        silent for LATE_CYCLES cycles is decided on it instead ("late", once a cycle, see late_bound), until its
+        newest good data is older than the late deadline (policy.late_deadline_s)."""
         if self.policy == POLICY_OFF:
             return []
         self._begin(now_ns)
         out = []
         for r in self._robots.values():
             since = r.arrival_ns if r.arrival_ns is not None else self.start_ns
-            if now_ns - since <= self.deadline_ns:
-                if (now_ns - since > self.late_ns and self._bounded(r, now_ns)
-                        and (r.last_out_ns is None or now_ns - r.last_out_ns >= self.period_ns)):
+            if now_ns - since > self.late_ns and self._bounded(r, now_ns):
+                if r.last_out_ns is None or now_ns - r.last_out_ns >= self.period_ns:
                     out.append(self._late(r, "late", now_ns))
+                continue
+            if now_ns - since <= self.deadline_ns:
                 continue
             if r.overdue and r.last_out_ns is not None and now_ns - r.last_out_ns < self.deadline_ns:
                 continue
@@ -584,8 +589,12 @@ class Decider:
 
     def _bounded(self, r: _Robot, now_ns: int) -> bool:
         """Whether a robot's missing or incomplete data may be decided on the motion bound: it is moving freely (not
-        held) and its newest good data is younger than the deadline."""
-        return r.hold_kind is None and r.good is not None and now_ns - r.good_ns <= self.deadline_ns
+        held), its newest good data is younger than the late deadline, and every speed the bound needs is known
+        (else it is held at the deadline, as without a bound)."""
+        if r.hold_kind is not None or r.good is None or now_ns - r.good_ns > self.late_deadline_ns:
+            return False
+        known = (o.good is not None and o.good.max_speed is not None for o in self._robots.values())
+        return math.isfinite(self.obstacle_speed) and all(known)
 
     def _late(self, r: _Robot, reason: str, now_ns: int) -> Override:
         """Decide on late_bound: HOLD when it reaches d_min (or self_d_min), else eq. (1) as if approaching. The
