@@ -170,7 +170,7 @@ class Override(Message, frozen=True, kw_only=True):
     d_min: Annotated[Distance, _doc("m, HOLD at or under it")]
     d_max: Annotated[Distance, _doc("m, the zone's outer edge used: slowing starts under it")]
     approaching: Annotated[bool, _doc("the pair closes in faster than the 1 mm/s deadband")]
-    reason: Annotated[str, _doc("clear | warning | hold | receding | incomplete | stale | deadline | command")]
+    reason: Annotated[str, _doc("clear | warning | hold | receding | yield | late | incomplete | stale | deadline | command (late, and incomplete without hold: decided on the motion bound)")]
     cause: Annotated[str, _doc('the object of the pair acted on ("obstacle:<id>", "<robot>:<link>"), "" when none')] = ""
     decider: Annotated[str, _doc("the decider instance that made it (host-pid); the gateway follows one and holds on two")] = ""
 
