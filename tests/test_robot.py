@@ -91,11 +91,11 @@ def test_fk_matches_yourdfpy_scene_graph(cellfile, rid):
     """Our FK (products of per-joint factors) against yourdfpy's own scene graph at random joints."""
     import yourdfpy
 
-    from services.common.robot import _filename_handler
+    from services.common.urdf import filename_handler
 
     spec = load_cell(cellfile).robot(rid)
     model = RobotModel(spec)
-    u = yourdfpy.URDF.load(spec.urdf, filename_handler=_filename_handler, load_meshes=False, load_collision_meshes=False)
+    u = yourdfpy.URDF.load(spec.urdf, filename_handler=filename_handler(spec.urdf), load_meshes=False, load_collision_meshes=False)
     rng = np.random.default_rng(1)
     for _ in range(5):
         q = np.array([rng.uniform(max(j.lower, -3), min(j.upper, 3)) for j in spec.joints])

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -14,8 +13,7 @@ import yaml
 
 from protocol.keys import check_id
 from protocol.errors import ProtocolError
-
-PACKAGE_PREFIX = "package://"
+from services.common.urdf import PACKAGE_PREFIX, JointSpec, resolve_package, urdf_summary
 
 
 class CellError(ValueError):
@@ -40,14 +38,6 @@ class ToolSpec:
     mesh: str  # absolute path
     link: str
     pose: np.ndarray  # 4x4 tool2flange
-
-
-@dataclass(frozen=True)
-class JointSpec:
-    name: str
-    lower: float
-    upper: float
-    velocity: float
 
 
 @dataclass(frozen=True)
@@ -180,32 +170,6 @@ class Cell:
 
     def shards(self, rid: str) -> ShardSpec:
         return self.sharding.get(rid, ShardSpec(1, None))
-
-
-@lru_cache(maxsize=1)
-def example_robot_data_root() -> Path:
-    """The share folder the example-robot-data distribution installs its robots into."""
-    import importlib.metadata as md
-
-    try:
-        dist = md.distribution("example-robot-data")
-    except md.PackageNotFoundError:
-        raise FileNotFoundError("example-robot-data is not installed") from None
-    marker = "cmeel.prefix/share/example-robot-data/"
-    for f in dist.files or ():
-        s = str(f)
-        if s.startswith(marker):
-            return Path(dist.locate_file(marker)).resolve()
-    raise FileNotFoundError("example-robot-data is installed but holds no cmeel.prefix/share/example-robot-data")
-
-
-def resolve_package(uri: str) -> str:
-    """Resolve ``package://example-robot-data/...`` (the only package URDFs here use) to a file path."""
-    rest = uri[len(PACKAGE_PREFIX):]
-    pkg, _, sub = rest.partition("/")
-    if pkg != "example-robot-data":
-        raise FileNotFoundError(f"unknown package {pkg!r} in {uri!r}")
-    return str(example_robot_data_root() / sub)
 
 
 def pose_matrix(xyz=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -380,7 +344,7 @@ def parse_cell(text: str, file: str, base_dir: Path, *, urdf_joints=None) -> Cel
     max_age = doc.number(top.get("max_pose_age_s", 0.1), "max_pose_age_s", positive=True)
     if not isinstance(top["robots"], list) or not top["robots"]:
         doc.fail("robots", f"expected a non-empty list of robots, got {_kind(top['robots'])}")
-    load_joints = urdf_joints or _urdf_joints
+    load_joints = urdf_joints or urdf_summary
     robots: list[RobotSpec] = []
     for i, rv in enumerate(top["robots"]):
         robots.append(_robot(doc, rv, f"robots[{i}]", base_dir, load_joints))
@@ -408,13 +372,6 @@ def _unique(doc: _Doc, ids: list[str], path: str, what: str):
         if x in seen:
             doc.fail(f"{path}[{i}].id", f"duplicate {what} id {x!r}")
         seen.add(x)
-
-
-def _urdf_joints(urdf_path: str):
-    """(actuated joints with limits, link names that carry geometry of each kind) of a URDF."""
-    from services.common.robot import urdf_summary
-
-    return urdf_summary(urdf_path)
 
 
 def _robot(doc: _Doc, v: Any, path: str, base_dir: Path, load_joints) -> RobotSpec:

@@ -10,6 +10,7 @@ import tempfile
 from pathlib import Path
 
 from services.common.cell import Cell, CellError, parse_cell
+from services.common.urdf import is_package
 from protocol.keys import cell_description
 
 BUNDLE_VERSION = 1
@@ -26,7 +27,7 @@ def cell_files(cell: Cell) -> dict[str, str]:
     def visit(v):
         if isinstance(v, dict):
             for k, x in v.items():
-                if k in ("mesh", "urdf") and isinstance(x, str) and not x.startswith("package://"):
+                if k in ("mesh", "urdf") and isinstance(x, str) and not is_package(x):
                     p = Path(x) if os.path.isabs(x) else base / x
                     out[x] = str(p.resolve())
                 else:

@@ -1,72 +1,17 @@
-"""Robot geometry: URDF loading, per-link meshes in link frames (tool on its flange), forward kinematics, point velocities."""
+"""Robot geometry: per-link meshes in link frames (tool on its flange), forward kinematics, point velocities."""
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 import trimesh
-import yourdfpy
 
-from services.common import meshes as meshlib
-from services.common.cell import PACKAGE_PREFIX, JointSpec, RobotSpec, resolve_package
+from services.common import urdf
+from services.common.cell import RobotSpec
 
 TOOL_LINK = "tool"
-
-
-def _filename_handler(fname: str) -> str:
-    if fname.startswith(PACKAGE_PREFIX):
-        return resolve_package(fname)
-    return fname
-
-
-@lru_cache(maxsize=32)
-def _load_urdf(path: str) -> yourdfpy.URDF:
-    return yourdfpy.URDF.load(
-        path,
-        filename_handler=_filename_handler,
-        load_meshes=False,
-        load_collision_meshes=False,
-        build_scene_graph=False,
-        build_collision_scene_graph=False,
-    )
-
-
-def urdf_summary(path: str):
-    """(actuated joints with limits, {"collision": links, "visual": links, "all": links}) of a URDF."""
-    u = _load_urdf(path)
-    joints = []
-    for name in u.actuated_joint_names:
-        j = u.joint_map[name]
-        if j.type == "continuous" or j.limit is None or j.limit.lower is None:
-            lo, hi = -4 * math.pi, 4 * math.pi
-        else:
-            lo, hi = float(j.limit.lower), float(j.limit.upper)
-        vel = float(j.limit.velocity) if j.limit is not None and j.limit.velocity else 1.0
-        joints.append(JointSpec(name, lo, hi, vel))
-    order = _link_order(u)
-    coll = [ln for ln in order if u.link_map[ln].collisions]
-    vis = [ln for ln in order if u.link_map[ln].visuals]
-    return joints, {"collision": coll, "visual": vis, "all": order}
-
-
-def _link_order(u: yourdfpy.URDF) -> list[str]:
-    """Links root first, children in joint order (a stable kinematic order)."""
-    children: dict[str, list[str]] = {}
-    for j in u.robot.joints:
-        children.setdefault(j.parent, []).append(j.child)
-    child_links = {j.child for j in u.robot.joints}
-    roots = [ln.name for ln in u.robot.links if ln.name not in child_links]
-    if len(roots) != 1:
-        raise ValueError(f"URDF must have exactly one root link, found {roots}")
-    out, stack = [], [roots[0]]
-    while stack:
-        ln = stack.pop(0)
-        out.append(ln)
-        stack[0:0] = children.get(ln, [])
-    return out
 
 
 SELF_SAMPLES = 64  # random configurations a pair must touch in to count as "always touching"
@@ -137,40 +82,18 @@ def _joint_axis(j: _Joint, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return C[:3, :3] @ j.axis, C[:3, 3]
 
 
-def _element_mesh(geom, filename_handler) -> trimesh.Trimesh | None:
-    if geom.mesh is not None:
-        path = filename_handler(geom.mesh.filename)
-        m = trimesh.load(path, force="mesh")
-        if geom.mesh.scale is not None:
-            m.apply_scale(np.asarray(geom.mesh.scale, dtype=float))
-        return m
-    if geom.box is not None:
-        return meshlib.box(geom.box.size)
-    if geom.cylinder is not None:
-        return meshlib.cylinder(geom.cylinder.radius, geom.cylinder.length)
-    if geom.sphere is not None:
-        return meshlib.sphere(geom.sphere.radius)
-    return None
-
-
 class RobotModel:
     """One robot of a cell: joints, link meshes in link frames and forward kinematics in the cell frame."""
 
     def __init__(self, spec: RobotSpec):
         self.spec = spec
         self.id = spec.id
-        u = _load_urdf(spec.urdf)
         self.joint_names = spec.joint_names
         index = {n: i for i, n in enumerate(self.joint_names)}
         self._chain: list[_Joint] = []
-        by_child = {}
-        for ln in _link_order(u)[1:]:
-            for j in u.robot.joints:
-                if j.child == ln:
-                    by_child[ln] = j
-        for ln, j in by_child.items():
+        self.root, tree = urdf.tree(spec.urdf)
+        for j in tree:
             kind = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic"}.get(j.type, "fixed")
-            origin = np.array(j.origin, dtype=float) if j.origin is not None else np.eye(4)
             axis = np.array(j.axis if j.axis is not None else (1.0, 0.0, 0.0), dtype=float)
             norm = float(np.linalg.norm(axis))
             if kind != "fixed" and not norm > 0.0:
@@ -179,13 +102,10 @@ class RobotModel:
             idx, mult, off = -1, 1.0, 0.0
             if kind != "fixed":
                 if j.mimic is not None:
-                    idx = index[j.mimic.joint]
-                    mult = float(j.mimic.multiplier if j.mimic.multiplier is not None else 1.0)
-                    off = float(j.mimic.offset if j.mimic.offset is not None else 0.0)
+                    idx, mult, off = index[j.mimic[0]], j.mimic[1], j.mimic[2]
                 else:
                     idx = index[j.name]
-            self._chain.append(_Joint(j.name, j.parent, j.child, origin, kind, axis, idx, mult, off))
-        self.root = _link_order(u)[0]
+            self._chain.append(_Joint(j.name, j.parent, j.child, j.origin, kind, axis, idx, mult, off))
         self.links: tuple[str, ...] = spec.all_links
         self._ancestors = self._joint_ancestors()
         self._meshes: dict[str, trimesh.Trimesh] | None = None
@@ -211,21 +131,11 @@ class RobotModel:
     def link_meshes(self) -> dict[str, trimesh.Trimesh]:
         """Each geometry link's elements (each in its ``origin`` frame) merged into one mesh in the link frame; the tool's in the tool frame."""
         if self._meshes is None:
-            u = _load_urdf(self.spec.urdf)
             out = {}
             for ln in self.spec.links:
-                link = u.link_map[ln]
-                elements = link.collisions if self.spec.geometry == "collision" else link.visuals
-                parts = []
-                for el in elements:
-                    m = _element_mesh(el.geometry, _filename_handler)
-                    if m is None or len(m.faces) == 0:
-                        continue
-                    if el.origin is not None:
-                        m.apply_transform(np.asarray(el.origin, dtype=float))
-                    parts.append(m)
-                if parts:
-                    out[ln] = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
+                m = urdf.link_geometry(self.spec.urdf, ln, self.spec.geometry)
+                if m is not None:
+                    out[ln] = m
             if self.spec.tool:
                 # in the tool frame: poses() puts the tool frame at flange @ tool.pose
                 out[TOOL_LINK] = trimesh.load(self.spec.tool.mesh, force="mesh")
