@@ -273,7 +273,7 @@ def test_consecutive_cycles_with_a_moving_obstacle_equal_exhaustive(panel):
 
 
 def test_triangles_meet_at_a_point_of_both():
-    from services.common.engine import _triangles_meet
+    from services.common.parts import triangles_meet as _triangles_meet
 
     t1 = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # in z = 0
     t2 = np.array([[0.2, 0.2, -0.5], [0.2, 0.2, 0.5], [0.9, 0.9, 0.5]])  # pierces it

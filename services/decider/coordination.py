@@ -45,7 +45,7 @@ class _Path:
 
 def _spheres(cell: Cell):
     """Per robot: (model, {link: (centres k x 3 in the link frame, radii k)}) of covering spheres."""
-    from services.common.engine import SPHERES, _sphere_cover  # the engine's covers: they hold every triangle
+    from services.common.parts import SPHERES, sphere_cover  # the engine's covers: they hold every triangle
     from services.common.robot import RobotModel
 
     out = {}
@@ -57,7 +57,7 @@ def _spheres(cell: Cell):
             lo, hi = v.min(axis=0), v.max(axis=0)
             c = (lo + hi) / 2
             rad = float(np.max(np.linalg.norm(v - c, axis=1))) * (1 + 1e-12)
-            cover[ln] = _sphere_cover(mesh, c, rad)
+            cover[ln] = sphere_cover(mesh, c, rad)
         out[r.id] = (m, cover)
     assert SPHERES > 0
     return out
