@@ -88,12 +88,14 @@ class Scene:
         for r in cell.robots:
             m = self.models[r.id]
             for ln, mesh in m.link_meshes().items():
-                self._add(robot_body(r.id, ln), r.id, ln, mesh)
+                name = robot_body(r.id, ln)
+                self.whole[name] = shared_body(name, r.id, ln, mesh)
         self._q: dict[str, tuple] = {}
         self._poses: dict[str, dict[str, np.ndarray]] = {}
         self._link_bodies = {r.id: [(self.whole[f"{r.id}:{ln}"]) for ln in self.models[r.id].links] for r in cell.robots}
         for o in cell.obstacles:
-            self._add(obstacle_body(o.id), None, o.id, obstacle_mesh(o))
+            name = obstacle_body(o.id)
+            self.whole[name] = shared_body(name, None, o.id, obstacle_mesh(o))
             self.set_obstacle(o.id, o.pose)
         self.enabled = {name: True for name in self.whole}
         # One pose array for all whole bodies (their _R/_t become views of its rows) and their
@@ -129,9 +131,6 @@ class Scene:
         self.self_horizon = self_horizon(cell.policy)
         for r in cell.robots:
             self.set_robot(r.id, r.program.waypoints[0].q)
-
-    def _add(self, name: str, robot: str | None, link: str, mesh) -> None:
-        self.whole[name] = shared_body(name, robot, link, mesh)
 
     def _number(self, b: Body) -> None:
         b.slot = len(self._all)

@@ -159,31 +159,27 @@ class ExactCache:
 
     def get(self, a: Body, b: Body, stats: dict):
         """The pair's BVH distance (d, p, q) when cached for this relative pose, else None."""
-        A, B = a.src, b.src
         hit = self._hits.get((id(a), id(b)))
-        if hit is None:
+        if hit is None or not np.array_equal(hit[0], _relative(a, b)):
             return None
-        rel = np.concatenate(((A._R.T @ B._R).ravel(), A._R.T @ (B._t - A._t)))
-        if not np.array_equal(hit[0], rel):
-            return None
+        A = a.src
         stats["cached"] += 1
         _, d, pa, qa = hit
         return d, A._R @ pa + A._t, A._R @ qa + A._t
 
-    def distance(self, a: Body, b: Body, stats: dict):
-        """The pair's BVH distance (d, p, q), from the cache when its relative pose is unchanged."""
-        A, B = a.src, b.src
-        rel = np.concatenate(((A._R.T @ B._R).ravel(), A._R.T @ (B._t - A._t)))
-        key = (id(a), id(b))
-        hit = self._hits.get(key)
-        if hit is not None and np.array_equal(hit[0], rel):
-            stats["cached"] += 1
-            _, d, pa, qa = hit
-            return d, A._R @ pa + A._t, A._R @ qa + A._t
+    def compute(self, a: Body, b: Body, stats: dict):
+        """The pair's BVH distance (d, p, q), computed and kept for its relative pose (ask ``get`` first)."""
+        A = a.src
         stats["exact"] += 1
         d, p, q = exact_pair(a, b)
-        self._hits[key] = (rel, d, A._R.T @ (p - A._t), A._R.T @ (q - A._t))
+        self._hits[(id(a), id(b))] = (_relative(a, b), d, A._R.T @ (p - A._t), A._R.T @ (q - A._t))
         return d, p, q
+
+
+def _relative(a: Body, b: Body) -> np.ndarray:
+    """b's whole body's pose in a's whole body's frame: rotation rows, then translation."""
+    A, B = a.src, b.src
+    return np.concatenate(((A._R.T @ B._R).ravel(), A._R.T @ (B._t - A._t)))
 
 
 _SEARCH = object()  # PairSearch._bound_only: "search instead"
@@ -357,7 +353,7 @@ class PairSearch:
                         push(heap, Entry(bound, stage, tick, a, b, hull))  # no time for it: the bound stays open
                         tick += 1
                         continue
-                    got = cache.distance(a, b, stats)
+                    got = cache.compute(a, b, stats)
                 d, p, q = got
                 # the exact value is the pair's best lower bound (less rounding): carried into the next query,
                 # less the motion since, it keeps a near pair's bound tight when a budget stops the search early
