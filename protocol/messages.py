@@ -21,7 +21,8 @@ from protocol.errors import ProtocolError
 #       decider instance that made it (``decider``: the gateway follows one). Later, with defaults
 #       (version-3 traces without them decode as exact): DistanceReport and Closest carry ``exact``
 #       and ``gap`` (a query whose time budget ran out reports a proven lower bound); then ``max_speed``
-#       (the robot's fastest point, for the decider's bound on late data; None in older traces: unknown).
+#       and ``max_self_speed`` (the robot's fastest point and own-pair closing speed, for the decider's bound
+#       on late data; None in older traces: unknown).
 SCHEMA_VERSION = 3
 
 # The same name is used as the Zenoh encoding and the MCAP message encoding.
@@ -125,6 +126,9 @@ class DistanceReport(Message, frozen=True, kw_only=True):
     max_speed: Annotated[Annotated[float, msgspec.Meta(ge=0.0)] | None,
                          _doc("m/s: no point of the robot's bodies moved faster at stamp_ns (from the joint velocities "
                               "and the bodies' bounding spheres); None: unknown")] = None
+    max_self_speed: Annotated[Annotated[float, msgspec.Meta(ge=0.0)] | None,
+                              _doc("m/s: no pair of the robot's own checked links closed faster at stamp_ns (the joints "
+                                   "between them); None: unknown")] = None
 
 
 class Closest(Message, frozen=True, kw_only=True):
@@ -154,6 +158,9 @@ class Closest(Message, frozen=True, kw_only=True):
     max_speed: Annotated[Annotated[float, msgspec.Meta(ge=0.0)] | None,
                          _doc("m/s: no point of the robot's bodies moved faster at stamp_ns (from the joint velocities "
                               "and the bodies' bounding spheres); None: unknown")] = None
+    max_self_speed: Annotated[Annotated[float, msgspec.Meta(ge=0.0)] | None,
+                              _doc("m/s: no pair of the robot's own checked links closed faster at stamp_ns (the joints "
+                                   "between them); None: unknown")] = None
 
 
 class Override(Message, frozen=True, kw_only=True):

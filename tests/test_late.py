@@ -41,35 +41,48 @@ def _element_points(e) -> np.ndarray:
     return local @ e.T[:3, :3].T + e.T[:3, 3]
 
 
-def _robot_points(rob, q) -> np.ndarray:
-    pts = []
+def _body_points(rob, q) -> dict[str, np.ndarray]:
+    """Per body, points on it in the cell frame."""
+    out = {}
     for ln, T in rob.fk(q).items():
+        pts = []
         for e in rob.elements[ln]:
             e.place(T)
             pts.append(_element_points(e))
-    return np.vstack(pts)
+        out[ln] = np.vstack(pts)
+    return out
 
 
 @pytest.mark.parametrize("name", ["ur3", "ur10", "panda", "xarm7", "kinova", "z1"])
-def test_the_fastest_point_bound_holds_against_the_oracle_fk(name, tmp_path):
-    """No point of any body moves faster than RobotModel.speed_bound, by finite differences of yourdfpy's FK."""
+def test_the_speed_bounds_hold_against_the_oracle_fk(name, tmp_path):
+    """No point of any body moves faster than RobotModel.speed_bounds' first value, and no two points of a checked
+    own pair close faster than its second, by finite differences of yourdfpy's FK."""
     path = make_cell(7, tmp_path, robots=[name])
     cell = load_cell(path)
     spec = cell.robots[0]
     model = RobotModel(spec)
     rob = Oracle(path).robots[spec.id]
+    pairs = [p for p in model.self_pairs if all(x in rob.elements for x in p)]
     limits = np.array([j.velocity for j in spec.joints])
     rng = np.random.default_rng(3)
-    ratios = []
+    ratios, self_ratios = [], []
     for _ in range(12):
         q = np.array(random_q(urdf_path(spec.urdf), rng))
         qd = rng.uniform(-1.0, 1.0, len(q)) * limits
         h = 1e-6
-        true = float(np.max(np.linalg.norm(_robot_points(rob, q + h * qd) - _robot_points(rob, q), axis=1))) / h
-        bound = model.speed_bound(model.poses(tuple(q)), qd)
-        assert true <= bound * (1 + 1e-5) + 1e-9, (name, q.tolist(), qd.tolist(), true, bound)
-        ratios.append(true / bound)
-    assert max(ratios) > 0.2, ratios  # a bound, not a vacuous one
+        a, b = _body_points(rob, q), _body_points(rob, q + h * qd)
+        moved = {ln: (b[ln] - a[ln]) / h for ln in a}
+        true = max(float(np.max(np.linalg.norm(v, axis=1))) for v in moved.values())
+        fast, closing = model.speed_bounds(model.poses(tuple(q)), qd)
+        assert true <= fast * (1 + 1e-5) + 1e-9, (name, q.tolist(), qd.tolist(), true, fast)
+        ratios.append(true / fast)
+        sub = {ln: v[:: max(len(v) // 150, 1)] for ln, v in moved.items()}  # relative velocities of point pairs
+        rel = max((float(np.max(np.linalg.norm(sub[x][:, None, :] - sub[y][None, :, :], axis=2))) for x, y in pairs), default=0.0)
+        assert rel <= closing * (1 + 1e-5) + 1e-9, (name, q.tolist(), qd.tolist(), rel, closing)
+        if closing > 0:
+            self_ratios.append(rel / closing)
+    assert max(ratios) > 0.2, ratios  # bounds, not vacuous ones
+    assert not pairs or max(self_ratios) > 0.1, self_ratios
 
 
 def test_the_late_bound_never_exceeds_the_oracle_distance_along_the_programs():
@@ -98,11 +111,12 @@ def test_the_late_bound_never_exceeds_the_oracle_distance_along_the_programs():
         for rid, (d, own, q, qd) in now.items():
             m = models[rid]
             z = (0.0, 0.0, 0.0)
+            fast, closing = m.speed_bounds(m.poses(tuple(q)), qd)
             sp = SelfPair(distance=own, link="a", other=f"{rid}:b", point=z, other_point=z, point_velocity=z, other_velocity=z)
             c = Closest(cell=cell.name, robot=rid, cycle=1, stamp_ns=T0, distance=d, link="x", other="y", point=(0.0, 0.0, 0.0),
                         other_point=(d, 0.0, 0.0), point_velocity=(0.0, 0.0, 0.0), other_velocity=(0.0, 0.0, 0.0),
                         approach_speed=0.0, link_speed=0.0, link_accel=0.0, link_jerk=0.0, complete=True,
-                        max_speed=m.speed_bound(m.poses(tuple(q)), qd), self_pair=sp if own < 0.1 else None)
+                        max_speed=fast, max_self_speed=closing, self_pair=sp if own < 0.1 else None)
             dec.on_closest(c, T0)
         for tau in (0.005, 0.01, 0.02, 0.04):
             later = state(t + tau)

@@ -207,13 +207,14 @@ class Aggregator:
             other=best.other, point=best.point, other_point=best.other_point, point_velocity=_t(vp),
             other_velocity=_t(vq), approach_speed=approach, link_speed=speed, link_accel=accel if math.isfinite(accel) else 0.0,
             link_jerk=jerk if math.isfinite(jerk) else 0.0, complete=True, missing=(), self_pair=sp,
-            positions=best.positions, exact=exact, gap=bound_gap, max_speed=_max_speed(c.reports.values()),
+            positions=best.positions, exact=exact, gap=bound_gap, max_speed=_largest(c.reports.values(), "max_speed"),
+            max_self_speed=_largest(c.reports.values(), "max_self_speed"),
         )
 
 
-def _max_speed(reports) -> float | None:
-    """The robot's fastest point over a cycle's shards (each bounds all of the robot's bodies); None if one does not say."""
-    speeds = [rep.max_speed for rep in reports]
+def _largest(reports, field: str) -> float | None:
+    """A speed bound over a cycle's shards (each bounds all of the robot's bodies): the largest; None if one does not say."""
+    speeds = [getattr(rep, field) for rep in reports]
     return None if any(v is None for v in speeds) else max(speeds)
 
 

@@ -256,36 +256,51 @@ class RobotModel:
                 vz += rate * az
         return np.array([vx, vy, vz])
 
-    def speed_bound(self, poses: dict[str, np.ndarray], qd) -> float:
-        """No point of this robot's bodies moves faster than this, m/s, at joint velocities ``qd`` with its links at
+    def speed_bounds(self, poses: dict[str, np.ndarray], qd) -> tuple[float, float]:
+        """(fastest point, fastest closing of a checked own pair), m/s, at joint velocities ``qd`` with the links at
         ``poses`` (this model's ``poses(q)``).
 
-        A point p of a body moves at sum_k rate_k * axis_k x (p - o_k) over the moving joints k above it, so
-        |v| <= sum_k |rate_k| * (|c - o_k| + r) with (c, r) the body's bounding sphere (a prismatic joint adds
-        |rate_k|). The largest over the bodies; a handful of float operations per body and joint.
+        A point p of body b moves at sum_k rate_k * axis_k x (p - o_k) over the moving joints k above b, so
+        |v| <= sum_k |rate_k| * (|c_b - o_k| + r_b) with (c_b, r_b) b's bounding sphere (a prismatic joint adds
+        |rate_k|): the first value is the largest over the bodies. Two bodies of one robot keep their distance
+        under the joints above both (a rigid motion of the pair), so a self pair (a, b) closes at most at the sum of
+        those terms over the joints above only one of them: the second value is the largest over ``self_pairs``
+        (0 with none). A handful of float operations per body, joint and pair.
         """
         if self._speed_terms is None:
-            terms = []
+            bodies = []
             for ln, mesh in self.link_meshes().items():
                 v = np.asarray(mesh.vertices, dtype=float)
                 c = (v.min(axis=0) + v.max(axis=0)) / 2
                 r = float(np.max(np.linalg.norm(v - c, axis=1))) * (1 + 1e-12)
                 joints = [(k, self._chain[k].kind == "revolute", abs(self._chain[k].multiplier)) for k in self._ancestors[ln]]
-                terms.append((ln, joints, c, r))
-            self._speed_terms = terms
+                bodies.append((ln, joints, c, r))
+            slot = {ln: i for i, (ln, _, _, _) in enumerate(bodies)}
+            pairs = []
+            for a, b in self.self_pairs:
+                ka, kb = set(self._ancestors[a]), set(self._ancestors[b])
+                pairs.append((slot[a], tuple(sorted(ka - kb)), slot[b], tuple(sorted(kb - ka))))
+            self._speed_terms = (bodies, pairs)
+        bodies, pairs = self._speed_terms
+        terms: list[dict[int, float]] = []
         best = 0.0
-        for ln, joints, c, r in self._speed_terms:
+        for ln, joints, c, r in bodies:
             T = poses[ln]
             cx = T[0, 0] * c[0] + T[0, 1] * c[1] + T[0, 2] * c[2] + T[0, 3]
             cy = T[1, 0] * c[0] + T[1, 1] * c[1] + T[1, 2] * c[2] + T[1, 3]
             cz = T[2, 0] * c[0] + T[2, 1] * c[1] + T[2, 2] * c[2] + T[2, 3]
-            v = 0.0
+            per: dict[int, float] = {}
             for k, revolute, mult in joints:
                 rate = abs(float(qd[self._chain[k].index])) * mult
                 if revolute:
                     o = poses[self._chain[k].child]  # the joint's origin is where its child frame has it
-                    v += rate * (math.sqrt((cx - o[0, 3]) ** 2 + (cy - o[1, 3]) ** 2 + (cz - o[2, 3]) ** 2) + r)
+                    per[k] = rate * (math.sqrt((cx - o[0, 3]) ** 2 + (cy - o[1, 3]) ** 2 + (cz - o[2, 3]) ** 2) + r)
                 else:
-                    v += rate
-            best = max(best, v)
-        return best
+                    per[k] = rate
+            terms.append(per)
+            best = max(best, sum(per.values()))
+        closing = 0.0
+        for ia, only_a, ib, only_b in pairs:
+            ta, tb = terms[ia], terms[ib]
+            closing = max(closing, sum(ta[k] for k in only_a) + sum(tb[k] for k in only_b))
+        return best, closing

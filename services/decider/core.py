@@ -482,7 +482,7 @@ class Decider:
         ``max_speed`` then and a the policy's ``late_accel`` (the fastest a robot's points speed up); each other
         robot at most (v' + a'*span)*tau with v' from its own newest good Closest and span the time from that one's
         stamp to the farther end of [t0, now]; a dynamic obstacle at its scripted peak speed. Unknown speeds give
-        -inf. Own links close at most twice the robot's own motion.
+        -inf. Own links close at most at (w + a*tau)*tau with w its ``max_self_speed``, else at twice its own motion.
         """
         r = self._robot(robot)
         g = r.good
@@ -500,10 +500,12 @@ class Decider:
             span = max(self._since(o, now_ns), abs(tau - self._since(o, now_ns)))
             other = max(other, (o.good.max_speed + a * span) * tau)
         d = g.distance - own - other
+        # own pairs close at their max_self_speed (the joints between them), or at most twice the robot's motion
+        closing = own * 2.0 if g.max_self_speed is None else (g.max_self_speed + a * tau) * tau
         if g.self_pair is not None:
-            s = g.self_pair.distance - 2.0 * own
+            s = g.self_pair.distance - closing
         else:  # every own pair was beyond the self horizon (or self-collision is off for the robot)
-            s = self_horizon(self.spec) - 2.0 * own if self.cell.robot(robot).self_check else None
+            s = self_horizon(self.spec) - closing if self.cell.robot(robot).self_check else None
         return d, s
 
     def self_zone(self, robot: str, closing: float) -> float:

@@ -226,6 +226,7 @@ class Worker:
                 compute_ns=max(int(timer() - t0), 0), skipped=skipped, unknown=tuple(unknown) or ("everything",),
                 inputs=inputs, poses=poses,
             )
+        speed, self_speed = self.scene.models[self.robot].speed_bounds(self.scene.robot_poses(self.robot), used[self.robot].velocities)
         return DistanceReport(
             cell=self.cell.name,
             robot=self.robot,
@@ -249,7 +250,8 @@ class Worker:
             positions=tuple(own.positions),
             exact=res.exact,
             gap=res.gap,
-            max_speed=self.scene.models[self.robot].speed_bound(self.scene.robot_poses(self.robot), used[self.robot].velocities),
+            max_speed=speed,
+            max_self_speed=self_speed,
         )
 
     def _self_pair(self, js: JointState, found) -> SelfPair | None:
