@@ -256,6 +256,30 @@ class RobotModel:
                 vz += rate * az
         return np.array([vx, vy, vz])
 
+    def joint_reach(self) -> np.ndarray:
+        """Per actuated joint i, a bound R_i on |p - o_i| for every point p that joint moves, in any configuration:
+        the longest chain of joint offsets below it plus the farthest mesh vertex of a body on that chain (1 for a
+        prismatic joint: its motion moves every point by the same amount). Mimic joints add to their source joint."""
+        radius = {ln: float(np.max(np.linalg.norm(np.asarray(m.vertices), axis=1))) for ln, m in self.link_meshes().items()}
+        children: dict[str, list[_Joint]] = {}
+        for j in self._chain:
+            children.setdefault(j.parent, []).append(j)
+
+        def farthest(link: str) -> float:
+            """Longest reach from the frame of ``link`` to any point of it or its descendants."""
+            best = radius.get(link, 0.0)
+            if self.spec.tool and link == self.spec.tool.link:
+                best = max(best, float(np.linalg.norm(self.spec.tool.pose[:3, 3])) + radius.get(TOOL_LINK, 0.0))
+            for j in children.get(link, []):
+                best = max(best, float(np.linalg.norm(j.origin[:3, 3])) + farthest(j.child))
+            return best
+
+        R = np.zeros(len(self.joint_names))
+        for j in self._chain:
+            if j.index >= 0:
+                R[j.index] += abs(j.multiplier) * (farthest(j.child) if j.kind == "revolute" else 1.0)
+        return R
+
     def speed_bounds(self, poses: dict[str, np.ndarray], qd) -> tuple[float, float]:
         """(fastest point, fastest closing of a checked own pair), m/s, at joint velocities ``qd`` with the links at
         ``poses`` (this model's ``poses(q)``).

@@ -17,29 +17,8 @@ from services.common.engine import Scene
 
 
 def reach_bounds(scene: Scene, rid: str) -> np.ndarray:
-    """R_i per actuated joint: an upper bound on |p - o_i| for every point p moved by joint i."""
-    model = scene.models[rid]
-    chain = model._chain  # noqa: SLF001 (the kinematic tree is the model's own data)
-    radius = {ln: float(np.max(np.linalg.norm(scene.whole[f"{rid}:{ln}"].mesh.vertices, axis=1))) for ln in model.links}
-    children: dict[str, list] = {}
-    for j in chain:
-        children.setdefault(j.parent, []).append(j)
-
-    def farthest(link: str) -> float:
-        """Longest reach from the frame of ``link`` to any point of it or its descendants."""
-        best = radius.get(link, 0.0)
-        if model.spec.tool and link == model.spec.tool.link:
-            best = max(best, float(np.linalg.norm(model.spec.tool.pose[:3, 3])) + radius.get("tool", 0.0))
-        for j in children.get(link, []):
-            best = max(best, float(np.linalg.norm(j.origin[:3, 3])) + farthest(j.child))
-        return best
-
-    R = np.zeros(len(model.joint_names))
-    for j in chain:
-        if j.index >= 0:
-            reach = farthest(j.child) if j.kind == "revolute" else 1.0
-            R[j.index] += abs(j.multiplier) * reach  # mimic joints add to their source joint
-    return R
+    """R_i per actuated joint: an upper bound on |p - o_i| for every point p moved by joint i (RobotModel.joint_reach)."""
+    return scene.models[rid].joint_reach()
 
 
 def true_min_distances(cell: Cell, ticks: list[tuple[int, dict[str, tuple[float, ...]], dict[str, np.ndarray]]],

@@ -13,7 +13,7 @@ from mcap.writer import CompressionType, Writer
 
 from protocol import keys
 from protocol.errors import ProtocolError
-from protocol.messages import ENCODING, SCHEMA_VERSION, TYPE_OF_KIND, decode, json_schema
+from protocol.messages import ENCODING, TYPE_OF_KIND, check_version, decode, json_schema
 from services.common.foxglove_view import (
     FRAME_TRANSFORMS,
     SCENE_UPDATE,
@@ -79,8 +79,7 @@ def _checked(payload: bytes, cls):
     if msg is None:
         decode(payload, cls)  # slow path, only for bad input: raises the contract's own message
         raise ProtocolError(f"{cls.__name__}: does not decode")
-    if msg.schema_version != SCHEMA_VERSION:
-        raise ProtocolError(f"{cls.__name__}: unknown schema_version {msg.schema_version} (this build speaks {SCHEMA_VERSION})")
+    check_version(cls, msg.schema_version)
     return msg
 
 

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import hashlib
 import os
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
 from protocol.messages import ENCODING, SCHEMA_VERSION
+from services.common.urdf import mesh_files
 
 
 def software_version() -> str:
@@ -56,32 +56,6 @@ def sha256_file(path: str) -> str:
     return h.hexdigest()
 
 
-def urdf_meshes(urdf: str, geometry: str) -> list[str]:
-    """Mesh files a URDF's ``collision`` or ``visual`` elements reference, resolved to paths (missing ones too)."""
-    from services.common.cell import PACKAGE_PREFIX, resolve_package
-
-    out: list[str] = []
-    tree = ET.parse(urdf)
-    for el in tree.getroot().iter(geometry):
-        for mesh in el.iter("mesh"):
-            name = mesh.get("filename")
-            if not name:
-                continue
-            if name.startswith(PACKAGE_PREFIX):
-                try:
-                    path = resolve_package(name)
-                except FileNotFoundError:
-                    path = name
-            elif name.startswith("file://"):
-                path = name[len("file://"):]
-            else:
-                path = name if os.path.isabs(name) else os.path.join(os.path.dirname(urdf), name)
-            path = os.path.normpath(path)
-            if path not in out:
-                out.append(path)
-    return out
-
-
 def cell_files(cell) -> dict[str, str]:
     """Every file the cell uses (URDFs, the meshes of the geometry each robot uses, tool and obstacle meshes) -> sha256 hex.
 
@@ -91,8 +65,8 @@ def cell_files(cell) -> dict[str, str]:
     for r in cell.robots:
         paths.append(r.urdf)
         try:
-            paths += urdf_meshes(r.urdf, r.geometry)
-        except (OSError, ET.ParseError) as exc:
+            paths += mesh_files(r.urdf, r.geometry)
+        except (OSError, ValueError, SyntaxError) as exc:  # lxml's parse errors are SyntaxErrors
             paths.append(f"{r.urdf} (meshes unreadable: {exc})")
         if r.tool is not None:
             paths.append(r.tool.mesh)

@@ -25,7 +25,7 @@ import msgspec
 
 from protocol import keys
 from protocol.errors import ProtocolError
-from protocol.messages import TYPE_OF_KIND, Closest, DistanceReport, Override, encode, decode
+from protocol.messages import POLICY_OFF, TYPE_OF_KIND, Closest, DistanceReport, Override, encode, decode
 from services.common.trace import TraceError, read_messages, trace_cell
 
 DIST_TOL = 1e-9
@@ -251,7 +251,7 @@ def _check_decider(cell, msgs, res: CheckResult) -> None:
     from services.decider.core import TICK_REASONS, Decider
 
     overrides = [(t, topic, m) for t, k, topic, m in msgs if k.kind == "override"]
-    decided = [(t, topic, m) for t, topic, m in overrides if m.policy != "off"]
+    decided = [(t, topic, m) for t, topic, m in overrides if m.policy != POLICY_OFF]
     if not decided:
         return
     first = decided[0][2]
@@ -263,7 +263,7 @@ def _check_decider(cell, msgs, res: CheckResult) -> None:
     resumes = sorted((m for _, k, _, m in msgs if k.kind == "resume"), key=lambda r: r.stamp_ns)
     pending_tick: dict[int, list[Override]] = {}
     for _, topic, m in sorted(decided, key=lambda x: x[2].stamp_ns):
-        if m.policy == "off":
+        if m.policy == POLICY_OFF:
             continue
         now = m.stamp_ns
         if m.reason in TICK_REASONS:
