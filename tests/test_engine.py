@@ -46,46 +46,51 @@ def world_mesh(scene, name):
 
 
 def assert_witnesses(scene, rid, res):
-    """Witness points lie on the two surfaces and are `distance` apart; in contact, one point on or inside both
-    (inside one of a closed mesh's shells, by trimesh's signed distance to that shell: link meshes are often
-    several overlapping shells, where a parity or nearest-surface test of the whole mesh is wrong)."""
+    """Witness points lie on the two surfaces (within TOL) and are `distance` apart; in contact, one point on or
+    inside both (inside one of a closed mesh's shells, by trimesh's signed distance to that shell: link meshes are
+    often several overlapping shells, where a parity or nearest-surface test of the whole mesh is wrong)."""
     p, q = np.array(res.point), np.array(res.other_point)
     if res.distance > 0:
-        assert abs(np.linalg.norm(p - q) - res.distance) <= 1e-9
+        assert abs(np.linalg.norm(p - q) - res.distance) <= TOL
     for name, pt in ((f"{rid}:{res.link}", p), (res.other, q)):
         m = world_mesh(scene, name)
         _, dist, _ = trimesh.proximity.closest_point(m, [pt])
-        if res.distance == 0.0 and dist[0] > 1e-7:
+        if res.distance == 0.0 and dist[0] > TOL:
             shells = [c for c in m.split(only_watertight=True)]
             assert any(trimesh.proximity.signed_distance(c, [pt])[0] > 0.0 for c in shells), (name, dist[0])
         else:
-            assert dist[0] <= 1e-7, (name, dist[0])
+            assert dist[0] <= TOL, (name, dist[0])
 
 
 @pytest.mark.parametrize("seed", range(4))
 def test_two_arm_random_configurations(two_arm, seed):
     rng = np.random.default_rng(seed)
     cell = two_arm.cell
-    contacts = 0
+    contacts = compared = 0
     for _ in range(10):
         for r in cell.robots:
             two_arm.set_robot(r.id, random_q(r, rng))
         for r in cell.robots:
-            got, _ = assert_equal_to_exhaustive(two_arm, r.id)
+            got, ref = assert_equal_to_exhaustive(two_arm, r.id)
             assert_witnesses(two_arm, r.id, got)
-            contacts += got.distance == 0.0
-    assert contacts < 20  # random poses are not all contact: the comparison is not trivially 0 == 0
+            compared += len(ref.links)
+            contacts += sum(x.distance == 0.0 for x in ref.links.values())
+    # the comparisons are of distances, not mostly 0 == 0: these seeds put 0 to 6 of the 180 link minima in contact
+    assert compared == 180 and contacts <= 18, contacts
 
 
 def test_panel_random_configurations_and_obstacle_moves(panel):
     rng = np.random.default_rng(7)
     r = panel.cell.robots[0]
+    contacts = 0
     for k in range(25):
         panel.set_robot(r.id, random_q(r, rng))
         xyz = rng.uniform([0.1, -0.4, 0.2], [0.6, 0.4, 0.9])
         panel.set_obstacle("clamp", quat_matrix(xyz, rng.normal(size=4)))
-        got, _ = assert_equal_to_exhaustive(panel, r.id)
+        got, ref = assert_equal_to_exhaustive(panel, r.id)
         assert_witnesses(panel, r.id, got)
+        contacts += ref.distance == 0.0
+    assert contacts <= 6, contacts  # 4 of the 25 poses touch the panel or the clamp: the rest compare distances
 
 
 def test_per_link_other_is_an_argmin(two_arm):
@@ -131,7 +136,7 @@ def test_exact_pair_asks_for_collision_first_and_agrees_with_the_distance_query(
                     assert np.array_equal(p, q)
                     for name in (a.name, b.name):
                         _, dist, _ = trimesh.proximity.closest_point(world_mesh(two_arm, name), [p])
-                        assert dist[0] <= 1e-7, (tau, name, dist[0])
+                        assert dist[0] <= TOL, (tau, name, dist[0])
                 else:
                     apart += 1
     assert contacts > 5 and apart > 100
