@@ -7,25 +7,21 @@ library's own reader and judged by the independent oracle (tests/oracle.py) over
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 
-from conftest import ROOT, free_port
+from conftest import cellguard, free_port
 
 TOL = 0.005  # m below d_min: the robot brakes along its path after the HOLD decision
 
 
 def run(cell, *args, record: Path | None = None, timeout=300):
     """`cellguard run CELL ARGS --json` (recording to ``record``): (summary, stderr)."""
-    cmd = [sys.executable, "-m", "services.cli", "run", str(cell), *args, "--listen", f"tcp/127.0.0.1:{free_port()}", "--json"]
-    if record is not None:
-        cmd += ["--record", str(record)]
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    rec = [] if record is None else ["--record", record]
+    out = cellguard("run", cell, *args, "--listen", f"tcp/127.0.0.1:{free_port()}", "--json", *rec, timeout=timeout)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
 

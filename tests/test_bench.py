@@ -5,20 +5,17 @@ answers equal the exhaustive loop's (bounds never above it), the recorder loses 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
 
-from conftest import ROOT
+from conftest import cellguard
 
 NUM = (int, float)
 
 
 @pytest.fixture(scope="module")
 def quick():
-    out = subprocess.run([sys.executable, "-m", "services.cli", "bench", "--quick", "--json"], cwd=ROOT, capture_output=True,
-                         text=True, timeout=900)
+    out = cellguard("bench", "--quick", "--json", timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
     lines = out.stdout.strip().splitlines()
     assert len(lines) == 1, out.stdout[-2000:]  # one JSON object; progress went to stderr
@@ -65,9 +62,7 @@ def test_the_recorder_loses_nothing(quick):
 
 
 def test_bad_arguments_are_errors():
-    out = subprocess.run([sys.executable, "-m", "services.cli", "bench", "--only", "engine,nothing"], cwd=ROOT, capture_output=True,
-                         text=True, timeout=120)
+    out = cellguard("bench", "--only", "engine,nothing")
     assert out.returncode == 2 and "unknown parts nothing" in out.stderr
-    out = subprocess.run([sys.executable, "-m", "services.cli", "bench", "--trace", "/no/such.mcap"], cwd=ROOT, capture_output=True,
-                         text=True, timeout=120)
+    out = cellguard("bench", "--trace", "/no/such.mcap")
     assert out.returncode == 2 and "no such file" in out.stderr

@@ -14,6 +14,7 @@ import msgspec
 import numpy as np
 import pytest
 
+import factories
 from conftest import PANEL, ROOT, TWO_ARM
 from protocol.messages import Closest, DistanceReport, decode, encode
 from services.aggregator.core import Aggregator
@@ -38,11 +39,6 @@ def stepper():
     """A clock (ns) for Worker.compute: one ns per look."""
     c = itertools.count()
     return lambda: next(c)
-
-
-@pytest.fixture(scope="module")
-def two_arm():
-    return load_cell(TWO_ARM)
 
 
 @pytest.fixture(scope="module")
@@ -267,10 +263,7 @@ def test_the_aggregator_passes_the_bound_on_with_a_conservative_approach(two_arm
 
 
 def _closest(cell, d, cycle, exact=True, gap=0.0, speed=0.2):
-    return Closest(cell=cell.name, robot="ur5", cycle=cycle, stamp_ns=10**12 + cycle * 10 * MS, distance=d, link="forearm_link",
-                   other="ur10:forearm_link", point=(0.0, 0.0, 0.0), other_point=(d, 0.0, 0.0), point_velocity=(speed, 0.0, 0.0),
-                   other_velocity=(0.0, 0.0, 0.0), approach_speed=speed, link_speed=speed, link_accel=0.0, link_jerk=0.0,
-                   complete=True, exact=exact, gap=gap)
+    return factories.closest(d, speed, cycle=cycle, stamp_ns=10**12 + cycle * 10 * MS, cell=cell.name, exact=exact, gap=gap)
 
 
 def test_the_decider_acts_on_a_bound_as_on_a_distance(two_arm):
@@ -308,12 +301,10 @@ def test_the_panel_cell_cut_is_a_bound_too():
 def test_a_run_on_a_tight_budget_replays_bit_for_bit_with_its_bounds_taken_as_given(tmp_path):
     """Every service as a process, the workers' budget far below what any query takes (the reports end on a
     bound): the trace re-decides bit for bit, each recorded bound no larger than the exact value recomputed."""
-    import subprocess
-    import sys
 
     import yaml
 
-    from conftest import free_port
+    from conftest import cellguard, free_port
 
     for item in (ROOT / "cells").iterdir():
         (tmp_path / item.name).symlink_to(item)
@@ -322,14 +313,12 @@ def test_a_run_on_a_tight_budget_replays_bit_for_bit_with_its_bounds_taken_as_gi
     cell = tmp_path / "tight.yaml"
     cell.write_text(yaml.safe_dump(doc, sort_keys=False))
     trace = tmp_path / "tight.mcap"
-    run = subprocess.run([sys.executable, "-m", "services.cli", "run", str(cell), "--duration", "4", "--record", str(trace), "--json",
-                          "--listen", f"tcp/127.0.0.1:{free_port()}"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    run = cellguard("run", cell, "--duration", "4", "--record", trace, "--json", "--listen", f"tcp/127.0.0.1:{free_port()}")
     assert run.returncode == 0, run.stderr[-3000:]
     from services.replay.check import _load
 
     reports = [m for _, k, _, m in _load(str(trace)) if k.kind == "distance"]
     assert len(reports) > 100 and sum(not r.exact for r in reports) > 20
-    out = subprocess.run([sys.executable, "-m", "services.cli", "replay", str(trace), "--check"], cwd=ROOT, capture_output=True,
-                         text=True, timeout=300)
+    out = cellguard("replay", trace, "--check")
     assert out.returncode == 0, out.stderr[-3000:]
     assert "recomputed and equal" in out.stdout and "ended on a bound" in out.stdout, out.stdout

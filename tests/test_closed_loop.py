@@ -2,12 +2,11 @@
 simulator tick of the recorded run (tests/closedloop.py), and by the run's own summary beside it."""
 
 import subprocess
-import sys
 
 import pytest
 
 from closedloop import TOL, judge, overrides, run, truth_ticks
-from conftest import PANEL, ROOT, TWO_ARM, free_port
+from conftest import PANEL, ROOT, TWO_ARM, WAIT, cellguard, free_port, wait_for
 from services.common.cell import load_cell
 
 FOLD = str(ROOT / "tests" / "data" / "fold.yaml")
@@ -99,38 +98,30 @@ def test_a_failing_service_stops_the_run_and_says_which(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", port))
         s.listen()
-        out = subprocess.run([sys.executable, "-m", "services.cli", "run", TWO_ARM, "--listen", f"tcp/127.0.0.1:{port}"],
-                             cwd=ROOT, capture_output=True, text=True, timeout=60)
+        out = cellguard("run", TWO_ARM, "--listen", f"tcp/127.0.0.1:{port}")
     assert out.returncode == 1 and "cannot listen" in out.stderr
     bad = tmp_path / "bad.yaml"
     bad.write_text("cell: x\n")
-    out = subprocess.run([sys.executable, "-m", "services.cli", "run", str(bad)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    out = cellguard("run", bad)
     assert out.returncode == 2 and str(bad) in out.stderr
 
 
-def test_a_service_that_dies_mid_run_stops_everything_and_is_named(tmp_path):
+def test_a_service_that_dies_mid_run_stops_everything_and_is_named(spawn, tmp_path):
     import os
     import signal
-    import time
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    p = subprocess.Popen([sys.executable, "-m", "services.cli", "run", TWO_ARM, "--listen", endpoint, "--logs", str(tmp_path)],
-                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        end = time.monotonic() + 90
-        while not (tmp_path / "gateway.log").exists() or "gateway connected" not in (tmp_path / "gateway.log").read_text():
-            assert p.poll() is None and time.monotonic() < end, p.stderr.read() if p.poll() is not None else "no start"
-            time.sleep(0.2)
-        victim = subprocess.run(["pgrep", "-f", f"worker .*--robot ur10 .*--connect {endpoint}"], capture_output=True, text=True)
-        pids = [int(x) for x in victim.stdout.split()]
-        assert pids, "the UR10 worker of this run"
-        os.kill(pids[0], signal.SIGKILL)
-        out, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-    assert p.returncode == 1
-    assert "worker-ur10-0of1 exited with status -9" in err, err[-2000:]
+    logs = tmp_path / "logs"
+    run = spawn(["run", TWO_ARM, "--listen", endpoint, "--logs", logs], name="run")
+    gateway_log = logs / "gateway.log"
+    wait_for(lambda: gateway_log.exists() and "gateway connected" in gateway_log.read_text() or not run.alive(), "the run's gateway")
+    assert run.alive(), run.output()
+    victim = subprocess.run(["pgrep", "-f", f"worker .*--robot ur10 .*--connect {endpoint}"], capture_output=True, text=True)
+    pids = [int(x) for x in victim.stdout.split()]
+    assert pids, "the UR10 worker of this run"
+    os.kill(pids[0], signal.SIGKILL)
+    assert run.p.wait(WAIT) == 1
+    assert "worker-ur10-0of1 exited with status -9" in run.output(), run.output()[-2000:]
     # nothing of the run is left behind
     left = subprocess.run(["pgrep", "-f", f"--connect {endpoint}"], capture_output=True, text=True)
     assert left.stdout.strip() == "", left.stdout

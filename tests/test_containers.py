@@ -17,7 +17,7 @@ import time
 
 import pytest
 
-from conftest import ROOT, TWO_ARM
+from conftest import ROOT, TWO_ARM, cellguard
 
 COMPOSE = ROOT / "deploy" / "compose.yaml"
 PROJECT = "cellguard-test"
@@ -115,8 +115,7 @@ def test_the_two_arm_cell_across_containers(image, tmp_path):
     trace = tmp_path / "two_arm.mcap"
     shutil.copy(os.path.join(vol, "two_arm.mcap"), trace)
     compose("down", "-v", check=False)
-    out = subprocess.run([sys.executable, "-m", "services.cli", "replay", str(trace), "--check"], cwd=ROOT, capture_output=True, text=True,
-                         timeout=600)
+    out = cellguard("replay", trace, "--check")
     assert out.returncode == 0 and "recomputed and equal" in out.stdout, out.stdout[-2000:] + out.stderr[-2000:]
     # no contact, over every tick of the simulator, by the oracle that shares no code with the services
     sys.path.insert(0, str(ROOT / "tests"))

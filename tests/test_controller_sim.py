@@ -12,14 +12,9 @@ import pytest
 
 from conftest import PANEL, TWO_ARM, free_port
 from protocol import ascii as A
-from services.common.cell import Program, load_cell, quat_matrix
+from services.common.cell import Program, quat_matrix
 from services.common.program import Trajectory, motion_pose, motion_velocity, trajectory
 from services.controller_sim.core import ControllerSim, RobotSim, matrix_quat, tcp_speed_function
-
-
-@pytest.fixture(scope="module")
-def two_arm():
-    return load_cell(TWO_ARM)
 
 
 def const_speed(v):
@@ -229,8 +224,8 @@ def test_requests_get_exactly_one_reply_each(two_arm):
     assert err.code == A.TOOLONG and err.seq == 77
 
 
-def test_truth_and_obstacle_poses():
-    cell = load_cell(PANEL)
+def test_truth_and_obstacle_poses(panel):
+    cell = panel
     sim = ControllerSim(cell, tcp_speed={"xarm7": const_speed(1.0)}, start_ns=1_000_000_000)
     run_for(sim, 0.02)
     t = sim.truth()
@@ -408,13 +403,13 @@ def test_bad_cell_and_busy_port_fail_with_one_line(spawn, tmp_path):
         assert len(out) == 1 and f"cannot listen on 127.0.0.1:{port}" in out[0]
 
 
-def test_sim_publishes_truth_every_tick_and_plays_dynamic_obstacles(spawn, router, zsession):
+def test_sim_publishes_truth_every_tick_and_plays_dynamic_obstacles(spawn, router, zsession, panel):
     import zenoh
 
     from protocol import keys
     from protocol.messages import ObstaclePose, SimTruth, decode
 
-    cell = load_cell(PANEL)
+    cell = panel
     poses = zsession.declare_subscriber(keys.all_obstacle_poses("panel"), zenoh.handlers.FifoChannel(100_000))
     truth = zsession.declare_subscriber(keys.sim_truth("panel"), zenoh.handlers.FifoChannel(100_000))
     # a second simulator of the same cell with --no-obstacles: the pose rate shows it stays quiet

@@ -40,7 +40,7 @@ def test_workers_are_spread_round_robin():
 def test_a_pinned_worker_runs_only_on_its_cpu(spawn, router):
     cpu = min(os.sched_getaffinity(0))
     w = spawn(["worker", str(TWO_ARM), "--robot", "ur5", "--cpus", str(cpu), "--connect", router], name="worker")
-    w.wait_output("ready", timeout=60)
+    w.wait_ready()
     assert os.sched_getaffinity(w.p.pid) == {cpu}
     bad = spawn(["worker", str(TWO_ARM), "--robot", "ur5", "--cpus", str(max(os.sched_getaffinity(0)) + 1), "--connect", router],
                 name="bad")
@@ -81,7 +81,7 @@ def test_a_worker_holds_its_cpu_latency_request_while_it_runs(spawn, router):
     before = current_cpu_latency_us()
     assert before > 7, f"another process holds a CPU latency request of {before} us"
     w = spawn(["worker", str(TWO_ARM), "--robot", "ur5", "--cpu-latency-us", "7", "--connect", router], name="worker")
-    w.wait_output("ready", timeout=60)
+    w.wait_ready()
     assert current_cpu_latency_us() == 7
     w.p.send_signal(signal.SIGTERM)
     assert w.p.wait(timeout=20) == 0

@@ -8,9 +8,8 @@ import math
 import msgspec
 import pytest
 
-from conftest import SERVICE_CELL as TWO_ARM
+import factories
 from protocol.messages import Closest, Override, encode
-from services.common.cell import load_cell
 from services.decider.core import (
     RECOVERY_FLOOR,
     RESTART_VALUE,
@@ -30,8 +29,8 @@ LAT = 3 * MS  # joint stamp -> decider arrival
 
 
 @pytest.fixture(scope="module")
-def cell():
-    return load_cell(TWO_ARM)
+def cell(service_cell):
+    return service_cell
 
 
 @pytest.fixture(scope="module")
@@ -44,20 +43,9 @@ def with_policy(cell, **kw):
     return dataclasses.replace(cell, policy=dataclasses.replace(cell.policy, **kw))
 
 
-def closest(d, speed=0.0, cycle=0, stamp_ns=None, robot="ur5", other_speed=0.0, complete=True, link_speed=None,
-            link_accel=0.0, link_jerk=0.0, cell="two_arm"):
-    """A Closest along x: this robot's witness point at the origin, the other at (d, 0, 0).
-
-    speed: this robot's point velocity along +x (toward the other: positive = own link approaching);
-    other_speed: the other point's velocity along -x (toward this robot: positive = it approaches).
-    """
-    return Closest(
-        cell=cell, robot=robot, cycle=cycle, stamp_ns=T0 + cycle * 4 * MS if stamp_ns is None else stamp_ns,
-        distance=d, link="forearm_link", other="ur10:forearm_link", point=(0.0, 0.0, 0.0), other_point=(d, 0.0, 0.0),
-        point_velocity=(speed, 0.0, 0.0), other_velocity=(-other_speed, 0.0, 0.0), approach_speed=speed + other_speed,
-        link_speed=abs(speed) if link_speed is None else link_speed, link_accel=link_accel, link_jerk=link_jerk,
-        complete=complete,
-    )
+def closest(d, speed=0.0, cycle=0, stamp_ns=None, **kw):
+    """factories.closest of ``cycle``, stamped at 250 Hz from T0 unless ``stamp_ns`` is given."""
+    return factories.closest(d, speed, cycle=cycle, stamp_ns=T0 + cycle * 4 * MS if stamp_ns is None else stamp_ns, **kw)
 
 
 class Feed:
@@ -532,22 +520,18 @@ def test_good_data_after_a_fault_never_restores_more_than_before(cell):
     """A robot slowed to a crawl, then held for an incomplete cycle, comes back at its crawl, not at the restart value."""
     dec = Decider(cell, "constant", "rate_independent", start_ns=0)
     t = 0
-    base = dict(cell=cell.name, robot="ur5", link="tool", other="ur10:tool", point=(0.0, 0.0, 0.0), other_point=(0.2, 0.0, 0.0),
-                other_velocity=(0.0, 0.0, 0.0), link_accel=0.0, link_jerk=0.0, missing=())
+    kw = dict(cell=cell.name, link="tool", other="ur10:tool")
     value = None
     for cycle in range(1, 40):
         t += 4_000_000
-        c = Closest(**base, cycle=cycle, stamp_ns=t, distance=0.2, point_velocity=(0.2, 0.0, 0.0), approach_speed=0.2,
-                    link_speed=0.2, complete=True)
-        value = dec.on_closest(c, t)[0].value
+        value = dec.on_closest(factories.closest(0.2, 0.2, cycle=cycle, stamp_ns=t, **kw), t)[0].value
     assert value < 0.01  # approaching inside the zone: slowed right down
     t += 4_000_000
-    held = dec.on_closest(Closest(**{**base, "missing": ("0of1",)}, cycle=40, stamp_ns=t, distance=0.0, point_velocity=(0.0, 0.0, 0.0),
-                                  approach_speed=0.0, link_speed=0.0, complete=False), t)[0]
+    hole = factories.closest(0.0, cycle=40, stamp_ns=t, other_point=(0.2, 0.0, 0.0), missing=("0of1",), complete=False, **kw)
+    held = dec.on_closest(hole, t)[0]
     assert held.hold and held.reason == "incomplete"
     t += 4_000_000
-    back = dec.on_closest(Closest(**base, cycle=41, stamp_ns=t, distance=0.2, point_velocity=(0.0, 0.0, 0.0), approach_speed=0.0,
-                                  link_speed=0.0, complete=True), t)[0]
+    back = dec.on_closest(factories.closest(0.2, cycle=41, stamp_ns=t, **kw), t)[0]
     assert not back.hold and back.value <= value * 1.2 + 1e-12
 
 

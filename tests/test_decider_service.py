@@ -11,21 +11,18 @@ import msgspec
 import pytest
 import yaml
 
-from conftest import SERVICE_CELL as TWO_ARM
+import factories
+from conftest import SERVICE_CELL as TWO_ARM, WAIT
 from protocol import keys
-from protocol.messages import Closest, Override, decode, encode
+from protocol.messages import Override, decode, encode
 
 CELL = "two_arm"
-WAIT = 30.0  # generous: the machine is shared
 
 
-def closest(d, speed=0.0, cycle=0, robot="ur5", complete=True, cell=CELL, link_speed=None):
-    return Closest(
-        cell=cell, robot=robot, cycle=cycle, stamp_ns=time.time_ns(), distance=d, link="forearm_link",
-        other="obstacle:block", point=(0.0, 0.0, 0.0), other_point=(d, 0.0, 0.0), point_velocity=(speed, 0.0, 0.0),
-        other_velocity=(0.0, 0.0, 0.0), approach_speed=speed, link_speed=abs(speed) if link_speed is None else link_speed,
-        link_accel=0.0, link_jerk=0.0, complete=complete,
-    )
+def closest(d, speed=0.0, cycle=0, robot="ur5", complete=True, **kw):
+    """factories.closest to the block, stamped now."""
+    return factories.closest(d, speed, cycle=cycle, robot=robot, complete=complete, stamp_ns=time.time_ns(), other="obstacle:block",
+                             **kw)
 
 
 class Overrides:
@@ -111,9 +108,7 @@ def pumps(zsession):
 
 
 def start_decider(spawn, router, *extra, cell=TWO_ARM):
-    pr = spawn(["decider", cell, "--connect", router, *extra], name="decider")
-    pr.wait_output("decider ready", timeout=WAIT)
-    return pr
+    return spawn(["decider", cell, "--connect", router, *extra], name="decider", ready=True)
 
 
 def manual_cell(tmp_path) -> str:

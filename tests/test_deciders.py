@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 
-from conftest import TWO_ARM
+from conftest import TWO_ARM, wait_for
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import ControllerCommand, Override, decode
@@ -13,8 +13,6 @@ from services.common.cell import load_cell
 from services.gateway.core import FOLLOW_NS
 from test_distributed import cell_copy, start_pipeline
 from test_gateway import PERIOD, Harness, key, override
-
-WAIT = 60.0
 
 
 def test_overrides_from_a_second_decider_hold_every_robot_until_it_is_silent():
@@ -78,22 +76,16 @@ def test_a_second_decider_process_holds_the_cell_and_the_gateway_says_so(spawn, 
     subs = [zsession.declare_subscriber(keys.all_commands(cell.name), keep(ControllerCommand, commands)),
             zsession.declare_subscriber(keys.all_overrides(cell.name), keep(Override, overrides))]
 
-    def wait(cond, what):
-        end = time.monotonic() + WAIT
-        while not cond():
-            assert time.monotonic() < end, f"timed out waiting for {what}"
-            time.sleep(0.05)
-
     try:
         a = spawn(["decider", cell_path, "--connect", router], name="decider-a")
-        a.wait_output("decider ready", timeout=WAIT)
+        a.wait_ready()
         start_pipeline(spawn, router, cell_path, ("ur5", "ur10"))
-        wait(lambda: any(not c.hold for c in commands if c.robot == "ur10"), "ur10 released by decider A")
+        wait_for(lambda: any(not c.hold for c in commands if c.robot == "ur10"), "ur10 released by decider A")
         followed = {o.decider for o in overrides}
         assert len(followed) == 1 and "" not in followed, followed
         b = spawn(["decider", cell_path, "--connect", router], name="decider-b")
-        b.wait_output("decider ready", timeout=WAIT)
-        wait(lambda: len({o.decider for o in overrides}) == 2, "overrides from decider B")
+        b.wait_ready()
+        wait_for(lambda: len({o.decider for o in overrides}) == 2, "overrides from decider B")
         time.sleep(0.5)  # what was in flight when B's first override came
         t_both = time.time_ns()
         time.sleep(1.5)
@@ -104,7 +96,7 @@ def test_a_second_decider_process_holds_the_cell_and_the_gateway_says_so(spawn, 
         assert "two deciders" in (tmp_path / "gateway.log").read_text()
         assert b.stop() == 0
         t_gone = time.time_ns()
-        wait(lambda: any(not c.hold for c in commands if c.stamp_ns > t_gone), "a robot released once decider B is gone")
+        wait_for(lambda: any(not c.hold for c in commands if c.stamp_ns > t_gone), "a robot released once decider B is gone")
     finally:
         for s in subs:
             s.undeclare()

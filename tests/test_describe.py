@@ -63,9 +63,8 @@ def test_the_plain_zenoh_line_prints_a_live_cells_joints(spawn, router):
     (line,) = [ln for ln in watch_block() if "declare_subscriber" in ln]
     assert line.startswith(".venv/bin/python -c ") and "tcp/127.0.0.1:7448" in line and "cellguard/two_arm/**" in line, line
     port = free_port()
-    spawn(["sim", TWO_ARM, "--port", port, "--connect", router], name="sim").wait_output("sim listening")
-    spawn(["gateway", TWO_ARM, "--controller", f"127.0.0.1:{port}", "--connect", router], name="gw").wait_output(
-        "gateway connected", timeout=60)
+    spawn(["sim", TWO_ARM, "--port", port, "--connect", router], name="sim", ready=True)
+    spawn(["gateway", TWO_ARM, "--controller", f"127.0.0.1:{port}", "--connect", router], name="gw", ready=True)
     # the README's line as it is, with this test's router and this interpreter
     cmd = line.replace("tcp/127.0.0.1:7448", router).replace(".venv/bin/python", sys.executable, 1)
     p = subprocess.Popen(["bash", "-c", cmd], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,

@@ -11,9 +11,10 @@ import pytest
 import yaml
 import zenoh
 
-from conftest import PANEL, TWO_ARM, free_port
+from conftest import PANEL, TWO_ARM, WAIT, free_port, wait_for
+from factories import override
 from protocol import keys
-from protocol.messages import Closest, DistanceReport, JointState, ObstaclePose, Override, decode, encode
+from protocol.messages import Closest, DistanceReport, JointState, ObstaclePose, decode, encode
 from services.common.cell import load_cell
 from services.common.engine import Scene
 
@@ -26,6 +27,7 @@ class Watch:
         self.joints = defaultdict(dict)  # cycle -> robot -> JointState
         self.reports = defaultdict(dict)  # (robot, cycle) -> shard -> report
         self.closest = defaultdict(list)  # robot -> [Closest]
+        self.arrived = defaultdict(list)  # robot -> the test's monotonic time each Closest arrived
         self.pubs = {r.id: zs.declare_publisher(keys.override(cell.name, r.id)) for r in cell.robots}
         self.passthrough = passthrough
         self.subs = [
@@ -38,9 +40,7 @@ class Watch:
         m = decode(s.payload.to_bytes(), JointState)
         self.joints[m.cycle][m.robot] = m
         if self.passthrough:
-            o = Override(cell=m.cell, robot=m.robot, cycle=m.cycle, stamp_ns=time.time_ns(), value=1.0, hold=False, policy="constant",
-                         law="linear", distance=1.0, d_min=0.02, d_max=0.45, approaching=False, reason="clear")
-            self.pubs[m.robot].put(encode(o))
+            self.pubs[m.robot].put(encode(override(m.robot, m.cycle, cell=m.cell, stamp_ns=time.time_ns(), distance=1.0)))
 
     def _report(self, s):
         m = decode(s.payload.to_bytes(), DistanceReport)
@@ -49,16 +49,12 @@ class Watch:
     def _closest(self, s):
         m = decode(s.payload.to_bytes(), Closest)
         self.closest[m.robot].append(m)
+        self.arrived[m.robot].append(time.monotonic())
 
-    def wait(self, cond, timeout=20.0, what="condition"):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if cond():
-                return
-            time.sleep(0.05)
-        raise AssertionError(f"timed out waiting for {what}")
+    def wait(self, cond, timeout=WAIT, what="condition"):
+        wait_for(cond, what, timeout)
 
-    def kill_until_incomplete(self, proc, robot, timeout=5.0) -> tuple[int, float]:
+    def kill_until_incomplete(self, proc, robot, timeout=WAIT) -> tuple[int, float]:
         """SIGKILL ``proc``, wait for an incomplete Closest of ``robot``: (how many it had before, seconds it took)."""
         proc.kill9()
         t_kill = time.monotonic()
@@ -84,17 +80,15 @@ def cell_copy(tmp_path, src, **changes) -> Path:
 
 def start_controller(spawn, router, cell_path, *extra):
     port = free_port()
-    spawn(["sim", cell_path, "--port", port, "--truth", "--connect", router, *extra], name="sim").wait_output("sim listening")
-    spawn(["gateway", cell_path, "--controller", f"127.0.0.1:{port}", "--connect", router], name="gateway").wait_output("gateway connected")
+    spawn(["sim", cell_path, "--port", port, "--truth", "--connect", router, *extra], name="sim", ready=True)
+    spawn(["gateway", cell_path, "--controller", f"127.0.0.1:{port}", "--connect", router], name="gateway", ready=True)
 
 
 def start_pipeline(spawn, router, cell_path, robots, aggregator=(), controller=()) -> dict:
     """One worker per robot, the aggregator, then the simulated controller and its gateway; the workers by robot."""
-    workers = {}
-    for rid in robots:
-        workers[rid] = spawn(["worker", cell_path, "--robot", rid, "--connect", router], name=f"worker-{rid}")
-        workers[rid].wait_output("ready")
-    spawn(["aggregator", cell_path, *aggregator, "--connect", router], name="agg").wait_output("aggregator ready")
+    workers = {rid: spawn(["worker", cell_path, "--robot", rid, "--connect", router], name=f"worker-{rid}", ready=True)
+               for rid in robots}
+    spawn(["aggregator", cell_path, *aggregator, "--connect", router], name="agg", ready=True)
     start_controller(spawn, router, cell_path, *controller)
     return workers
 
@@ -106,9 +100,9 @@ def test_workers_and_shards_give_the_engine_answer(spawn, router, zsession, tmp_
     try:
         for args in (["--robot", "ur5"], ["--robot", "ur10", "--shard", "0/2"], ["--robot", "ur10", "--shard", "1/2"],
                      ["--robot", "ur10", "--shard", "0/1"]):
-            spawn(["worker", path, *args, "--connect", router], name="worker-" + "-".join(args[1:]).replace("/", "of")).wait_output("ready")
+            spawn(["worker", path, *args, "--connect", router], name="worker-" + "-".join(args[1:]).replace("/", "of"), ready=True)
         # four workers on two cores: give the shards time to line up on the same cycles
-        spawn(["aggregator", path, "--deadline-ms", "30", "--connect", router], name="aggregator").wait_output("aggregator ready")
+        spawn(["aggregator", path, "--deadline-ms", "30", "--connect", router], name="aggregator", ready=True)
         start_controller(spawn, router, path)
         w.wait(lambda: len(w.closest["ur5"]) > 300 and len(w.closest["ur10"]) > 300, what="closest of both robots")
         scene = Scene(cell)
@@ -159,8 +153,8 @@ def test_workers_and_shards_give_the_engine_answer(spawn, router, zsession, tmp_
         w.close()
 
 
-def test_killing_a_worker_makes_its_robot_incomplete(spawn, router, zsession):
-    cell = load_cell(TWO_ARM)
+def test_killing_a_worker_makes_its_robot_incomplete(spawn, router, zsession, two_arm):
+    cell = two_arm
     w = Watch(zsession, cell)
     try:
         w5 = start_pipeline(spawn, router, TWO_ARM, ("ur5", "ur10"))["ur5"]
@@ -176,9 +170,9 @@ def test_killing_a_worker_makes_its_robot_incomplete(spawn, router, zsession):
         w.close()
 
 
-def test_killing_the_only_worker_of_a_one_robot_cell_makes_it_incomplete(spawn, router, zsession):
+def test_killing_the_only_worker_of_a_one_robot_cell_makes_it_incomplete(spawn, router, zsession, panel):
     """Nothing else reports in the panel cell: the aggregator notices the silence itself, within its deadline."""
-    cell = load_cell(PANEL)
+    cell = panel
     w = Watch(zsession, cell)
     try:
         worker = start_pipeline(spawn, router, PANEL, ("xarm7",), aggregator=("--deadline-ms", "100"))["xarm7"]
@@ -189,16 +183,17 @@ def test_killing_the_only_worker_of_a_one_robot_cell_makes_it_incomplete(spawn, 
         late = [c for c in w.closest["xarm7"][n:] if not c.complete]
         last = max(c.cycle for c in w.closest["xarm7"][:n])
         assert late[0].missing == ("0of1",) and late[0].distance == 0.0 and late[0].cycle > last
-        # once a deadline, not once a cycle: about 10 in a second at 100 ms
-        time.sleep(1.0)
-        late = [c for c in w.closest["xarm7"][n:] if not c.complete]
-        assert 5 <= len(late) <= 15 and [c.cycle for c in late] == sorted({c.cycle for c in late})
+        # once a deadline, not once a cycle: ten take about 0.9 s at 100 ms (a cycle is 4 ms), on a loaded machine more
+        w.wait(lambda: sum(not c.complete for c in w.closest["xarm7"][n:]) >= 10, what="ten incomplete closest")
+        late = [(c, t) for c, t in zip(w.closest["xarm7"][n:], w.arrived["xarm7"][n:]) if not c.complete][:10]
+        assert late[-1][1] - late[0][1] >= 0.45, [t for _, t in late]
+        assert [c.cycle for c, _ in late] == sorted({c.cycle for c, _ in late})
     finally:
         w.close()
 
 
-def test_dynamic_obstacle_moving_toward_the_robot(spawn, router, zsession):
-    cell = load_cell(PANEL)
+def test_dynamic_obstacle_moving_toward_the_robot(spawn, router, zsession, panel):
+    cell = panel
     w = Watch(zsession, cell, passthrough=False)  # no overrides: the gateway holds the arm still
     pub = zsession.declare_publisher(keys.obstacle_pose(cell.name, "clamp"))
     try:
@@ -229,28 +224,33 @@ def test_dynamic_obstacle_moving_toward_the_robot(spawn, router, zsession):
         w.close()
 
 
-def test_worker_fetches_the_cell_from_the_network(spawn, tmp_path):
+def test_worker_fetches_the_cell_from_the_network(spawn, tmp_path, two_arm):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     spawn(["router", "--listen", endpoint, "--cell", TWO_ARM], name="router-cell").wait_output("serving cell two_arm")
-    cell = load_cell(TWO_ARM)
+    cell = two_arm
     # run from another folder: nothing of cells/ is at hand, everything comes over Zenoh
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     w = spawn(["worker", "two_arm", "--cell-from-network", "--robot", "ur5", "--connect", endpoint], name="networker", cwd=elsewhere,
               env={"CELLGUARD_CACHE": str(tmp_path / "cache")})
-    w.wait_output("ready")
+    w.wait_ready()
     z = zenoh.open(__import__("services.common.zenoh_io", fromlist=["make_config"]).make_config(None, [endpoint], [], "peer"))
     got = []
     sub = z.declare_subscriber(keys.distance("two_arm", "ur5", "0of1"), lambda s: got.append(decode(s.payload.to_bytes(), DistanceReport)))
-    try:
-        time.sleep(0.5)
+    cycle = 0
+
+    def send():
+        # a new cycle each time, until the worker's answer arrives (the first may go out before the routes are up)
+        nonlocal cycle
+        cycle += 1
         for robot, q in (("ur10", cell.robot("ur10").program.waypoints[0].q), ("ur5", cell.robot("ur5").program.waypoints[0].q)):
-            z.put(keys.joints("two_arm", robot), encode(JointState(cell="two_arm", robot=robot, cycle=1, stamp_ns=1, received_ns=1,
-                                                                   positions=tuple(q), velocities=(0.0,) * 6, override=1.0, state="RUN")))
-        end = time.monotonic() + 10
-        while not got and time.monotonic() < end:
-            time.sleep(0.05)
-        assert got, w.output()
+            z.put(keys.joints("two_arm", robot), encode(JointState(cell="two_arm", robot=robot, cycle=cycle, stamp_ns=cycle,
+                                                                   received_ns=cycle, positions=tuple(q), velocities=(0.0,) * 6,
+                                                                   override=1.0, state="RUN")))
+        return got
+
+    try:
+        wait_for(send, "the worker's report", every=0.2)  # the spawn fixture shows the worker's log on a failure
         scene = Scene(cell)
         assert abs(got[0].distance - scene.exhaustive("ur5").distance) <= 1e-9
         # the tool meshes came with the bundle into the cache
@@ -262,8 +262,5 @@ def test_worker_fetches_the_cell_from_the_network(spawn, tmp_path):
 
 def test_worker_without_a_cell_server_says_why(spawn, router):
     w = spawn(["worker", "nocell", "--cell-from-network", "--robot", "ur5", "--connect", router], name="nocell")
-    deadline = time.monotonic() + 20
-    while w.alive() and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert w.p.returncode == 2
+    assert w.p.wait(WAIT) == 2
     assert "no answer on cellguard/nocell/cell" in w.output()

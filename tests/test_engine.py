@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import PANEL, TWO_ARM
-from services.common.cell import load_cell, quat_matrix
+from conftest import PANEL, TWO_ARM, cell_of
+from services.common.cell import quat_matrix
 from services.common.engine import Scene, exact_pair, reference_min, reference_pair
 
 TOL = 1e-9
@@ -13,12 +13,12 @@ TOL = 1e-9
 
 @pytest.fixture(scope="module")
 def two_arm():
-    return Scene(load_cell(TWO_ARM))
+    return Scene(cell_of(TWO_ARM))
 
 
 @pytest.fixture(scope="module")
 def panel():
-    return Scene(load_cell(PANEL))
+    return Scene(cell_of(PANEL))
 
 
 def random_q(spec, rng):

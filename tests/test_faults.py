@@ -14,10 +14,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import ROOT, TWO_ARM, free_port
+from conftest import ROOT, TWO_ARM, WAIT, free_port
 from netns import Hosts
 
-WAIT = 60.0  # generous: two cores, every service of a cell and the test's own watchers
 PORT = 7447
 
 
@@ -113,13 +112,13 @@ def start_cell(spawn, hosts: Hosts, cellfile: Path, place: dict[str, str], tmp_p
     procs["aggregator"] = spawn(["aggregator", cellfile, "--connect", router], name="aggregator", prefix=on("aggregator"))
     procs["decider"] = spawn(["decider", cellfile, "--connect", router], name=f"{place.get('decider', 'a')}-decider", prefix=on("decider"))
     for name in ("ur5", "ur10", "aggregator", "decider"):
-        procs[name].wait_output("ready", timeout=WAIT)
+        procs[name].wait_ready()
     port = free_port()
     procs["sim"] = spawn(["sim", cellfile, "--port", port, "--start", "hold", "--connect", router], name="sim", prefix=hosts.prefix("a"))
-    procs["sim"].wait_output("sim listening", timeout=WAIT)
+    procs["sim"].wait_ready()
     procs["gateway"] = spawn(["gateway", cellfile, "--controller", f"127.0.0.1:{port}", "--connect", router], name="gateway",
                              prefix=hosts.prefix("a"))
-    procs["gateway"].wait_output("gateway connected", timeout=WAIT)
+    procs["gateway"].wait_ready()
     return procs
 
 

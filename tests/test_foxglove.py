@@ -15,7 +15,7 @@ from conftest import TWO_ARM, free_port
 from protocol import keys
 from protocol.messages import JointState, decode, encode
 from services.common.bodies import body_poses
-from services.common.cell import load_cell, quat_matrix
+from services.common.cell import quat_matrix
 from services.common.foxglove_view import GREEN, LOG_LEVELS, RED, override_rgb, zone_rgb
 from services.foxglove.core import Bridge
 from test_recorder import CELL, MS, T0, closest, joint, obstacle, override
@@ -24,8 +24,8 @@ SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]  # the protocol's na
 
 
 @pytest.fixture(scope="module")
-def cell():
-    return load_cell(TWO_ARM)
+def cell(two_arm):
+    return two_arm
 
 
 @pytest.fixture(scope="module")
@@ -159,9 +159,9 @@ def test_the_bridge_serves_a_running_cell_to_a_foxglove_client(spawn, router, zs
     sub = zsession.declare_subscriber(keys.all_joints(CELL), zenoh.handlers.FifoChannel(100_000))
     port = free_port()
     bridge = spawn(["foxglove", TWO_ARM, "--port", port, "--connect", router], name="foxglove")
-    bridge.wait_output("foxglove bridge ready", timeout=120)
+    bridge.wait_ready(120)
     start_pipeline(spawn, router, TWO_ARM, ["ur5", "ur10"])
-    spawn(["decider", TWO_ARM, "--connect", router], name="decider").wait_output("decider ready", timeout=60)
+    spawn(["decider", TWO_ARM, "--connect", router], name="decider", ready=True)
 
     from websockets.sync.client import connect
 

@@ -14,13 +14,11 @@ import time
 import msgspec
 import pytest
 
-from conftest import ROOT, TWO_ARM, free_port
+from conftest import ROOT, TWO_ARM, WAIT, free_port, wait_for
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import Closest, ControllerCommand, DistanceReport, JointState, ObstaclePose, Override, SimTruth, decode, encode
 from services.common.cell import load_cell
-
-WAIT = 60.0  # generous: the machine is shared
 
 
 def _fuzz_module():
@@ -57,13 +55,11 @@ class Watch:
         return cb
 
     def wait(self, cond, what, timeout=WAIT):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
+        def locked():
             with self.lock:
-                if cond():
-                    return
-            time.sleep(0.05)
-        raise AssertionError(f"timed out waiting for {what}")
+                return cond()
+
+        wait_for(locked, what, timeout)
 
     def close(self):
         for s in self.subs:
@@ -78,20 +74,20 @@ def test_a_storm_of_bad_inputs_is_refused_counted_and_moves_nothing(spawn, route
     z = ["--connect", router]
     trace = tmp_path / "storm.mcap"
     procs = {"recorder": spawn(["record", cell_path, "-o", trace, *z], name="recorder")}
-    procs["recorder"].wait_output("recorder ready", timeout=WAIT)
+    procs["recorder"].wait_ready()
     for r in cell.robots:
         procs[f"worker {r.id}/0of1"] = spawn(["worker", cell_path, "--robot", r.id, *z], name=f"worker-{r.id}")
     for p in list(procs.values())[1:]:
-        p.wait_output("ready", timeout=WAIT)
+        p.wait_ready()
     procs["aggregator"] = spawn(["aggregator", cell_path, *z], name="aggregator")
     procs["decider"] = spawn(["decider", cell_path, *z], name="decider")
-    procs["aggregator"].wait_output("aggregator ready", timeout=WAIT)
-    procs["decider"].wait_output("decider ready", timeout=WAIT)
+    procs["aggregator"].wait_ready()
+    procs["decider"].wait_ready()
     port = free_port()
     procs["sim"] = spawn(["sim", cell_path, "--port", port, "--truth", "--start", "hold", *z], name="sim")
-    procs["sim"].wait_output("sim listening", timeout=WAIT)
+    procs["sim"].wait_ready()
     procs["gateway"] = spawn(["gateway", cell_path, "--controller", f"127.0.0.1:{port}", *z], name="gateway")
-    procs["gateway"].wait_output("gateway connected", timeout=WAIT)
+    procs["gateway"].wait_ready()
     try:
         # a clean loop first: the held robot held at contact, the other one running its program
         w.wait(lambda: any(c.robot == held and c.hold for c in w.commands), "the held robot's HOLD")

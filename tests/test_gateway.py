@@ -9,10 +9,10 @@ import time
 import pytest
 
 from conftest import TWO_ARM, free_port
+from factories import override
 from protocol import ascii as A
 from protocol import keys
-from protocol.messages import Override, encode
-from services.common.cell import load_cell
+from protocol.messages import encode
 from services.common.loglimit import LogLimiter
 from services.gateway.core import Gateway
 
@@ -22,17 +22,8 @@ Q5 = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
 
 
 @pytest.fixture(scope="module")
-def cell():
-    return load_cell(TWO_ARM)
-
-
-def override(robot="ur5", cycle=0, value=1.0, hold=False, cell="two_arm", **kw):
-    fields = dict(
-        cell=cell, robot=robot, cycle=cycle, stamp_ns=1, value=value, hold=hold, policy="constant", law="linear",
-        distance=0.5, d_min=0.02, d_max=0.45, approaching=False, reason="hold" if hold else "clear",
-    )
-    fields.update(kw)
-    return Override(**fields)
+def cell(two_arm):
+    return two_arm
 
 
 def key(robot="ur5", cell="two_arm"):

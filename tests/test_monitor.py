@@ -58,9 +58,8 @@ def test_monitor_once_against_a_live_sim_and_gateway(spawn, router, zsession):
     import zenoh
 
     port = free_port()
-    spawn(["sim", TWO_ARM, "--port", port, "--truth", "--connect", router], name="sim").wait_output("sim listening")
-    spawn(["gateway", TWO_ARM, "--controller", f"127.0.0.1:{port}", "--connect", router], name="gw").wait_output(
-        "gateway connected", timeout=30)
+    spawn(["sim", TWO_ARM, "--port", port, "--truth", "--connect", router], name="sim", ready=True)
+    spawn(["gateway", TWO_ARM, "--controller", f"127.0.0.1:{port}", "--connect", router], name="gw", ready=True)
     # the test plays aggregator + decider for ur5: a Closest and an Override for every 5th cycle it sees
     joints = zsession.declare_subscriber(keys.joints(CELL, "ur5"), zenoh.handlers.FifoChannel(10_000))
     mon = spawn(["monitor", TWO_ARM, "--once", "--window", "2", "--connect", router], name="monitor")

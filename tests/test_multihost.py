@@ -32,12 +32,12 @@ def test_shards_on_another_host_fetch_the_cell_and_complete_the_cycle(spawn, hos
     elsewhere.mkdir()
     for k in (0, 1):
         spawn(["worker", "two_arm", "--cell-from-network", "--robot", "ur10", "--shard", f"{k}/2", "--connect", router],
-              name=f"b-worker-ur10-{k}", prefix=on_b, cwd=elsewhere, env={"CELLGUARD_CACHE": str(tmp_path / "cache-b")}).wait_output("ready")
-    spawn(["worker", cellfile, "--robot", "ur5", "--connect", router], name="a-worker-ur5", prefix=on_a).wait_output("ready")
-    spawn(["aggregator", cellfile, "--deadline-ms", "30", "--connect", router], name="a-agg", prefix=on_a).wait_output("aggregator ready")
+              name=f"b-worker-ur10-{k}", prefix=on_b, cwd=elsewhere, env={"CELLGUARD_CACHE": str(tmp_path / "cache-b")}, ready=True)
+    spawn(["worker", cellfile, "--robot", "ur5", "--connect", router], name="a-worker-ur5", prefix=on_a, ready=True)
+    spawn(["aggregator", cellfile, "--deadline-ms", "30", "--connect", router], name="a-agg", prefix=on_a, ready=True)
     port = free_port()
-    spawn(["sim", cellfile, "--port", port, "--connect", router], name="a-sim", prefix=on_a).wait_output("sim listening")
-    spawn(["gateway", cellfile, "--controller", f"127.0.0.1:{port}", "--connect", router], name="a-gw", prefix=on_a).wait_output("gateway connected")
+    spawn(["sim", cellfile, "--port", port, "--connect", router], name="a-sim", prefix=on_a, ready=True)
+    spawn(["gateway", cellfile, "--controller", f"127.0.0.1:{port}", "--connect", router], name="a-gw", prefix=on_a, ready=True)
     # the test watches from host b too
     import subprocess
     import sys

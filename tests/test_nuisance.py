@@ -3,21 +3,19 @@ distance decided on beyond its d_max), the holds a decision on a proven bound wo
 
 from __future__ import annotations
 
-from conftest import TWO_ARM
-from protocol.messages import Override
-from services.common.cell import load_cell
+from conftest import TWO_ARM, cell_of
+from factories import override
 from services.launcher.core import RunLog
 
 MS = 1_000_000
 
 
 def ov(cycle, reason, distance, hold=False):
-    return Override(cell="two_arm", robot="ur5", cycle=cycle, stamp_ns=cycle * 10 * MS, value=0.0 if hold else 1.0, hold=hold,
-                    policy="constant", law="linear", distance=distance, d_min=0.02, d_max=0.45, approaching=False, reason=reason)
+    return override("ur5", cycle, 0.0 if hold else 1.0, hold, stamp_ns=cycle * 10 * MS, distance=distance, reason=reason)
 
 
 def test_a_hold_for_late_data_with_nothing_near_is_a_nuisance_and_one_near_something_is_not():
-    log = RunLog(load_cell(TWO_ARM))
+    log = RunLog(cell_of(TWO_ARM))
     feed = [ov(1, "clear", 0.60), ov(2, "deadline", 0.60, hold=True), ov(3, "deadline", 0.60, hold=True),  # one hold, a nuisance
             ov(4, "clear", 0.60),
             ov(5, "warning", 0.30), ov(6, "incomplete", 0.0, hold=True),  # near the block: not a nuisance

@@ -9,10 +9,12 @@ import os
 import time
 from collections import defaultdict
 
+import jsonschema
 import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+import factories
 from conftest import TWO_ARM
 from protocol import keys
 from protocol.messages import (
@@ -56,15 +58,12 @@ def joint(robot: str, cycle: int, t: int) -> JointState:
 
 
 def closest(robot: str, cycle: int, t: int, d: float = 0.321) -> Closest:
-    return Closest(cell=CELL, robot=robot, cycle=cycle, stamp_ns=t, distance=d, link="wrist_3_link", other="ur10:tool",
-                   point=(0.0, 0.1, 0.2), other_point=(0.0, 0.1, 0.5), point_velocity=(0.0, 0.0, 0.1),
-                   other_velocity=(0.0, 0.0, 0.0), approach_speed=0.1, link_speed=0.1, link_accel=0.0, link_jerk=0.0,
-                   complete=True)
+    return factories.closest(d, 0.1, robot=robot, cycle=cycle, stamp_ns=t, link="wrist_3_link", other="ur10:tool",
+                             point=(0.0, 0.1, 0.2), other_point=(0.0, 0.1, 0.5), point_velocity=(0.0, 0.0, 0.1))
 
 
 def override(robot: str, cycle: int, t: int, value: float = 0.5) -> Override:
-    return Override(cell=CELL, robot=robot, cycle=cycle, stamp_ns=t, value=value, hold=value == 0.0, policy="constant",
-                    law="linear", distance=0.321, d_min=0.02, d_max=0.45, approaching=True, reason="warning")
+    return factories.override(robot, cycle, value, value == 0.0, stamp_ns=t, distance=0.321, approaching=True, reason="warning")
 
 
 def distance(robot: str, shard: str, cycle: int, t: int) -> DistanceReport:
@@ -124,8 +123,8 @@ def write_trace(path, messages, *, alive=("gateway",), extra=(), flush_every: in
 
 
 @pytest.fixture(scope="module")
-def cell():
-    return load_cell(TWO_ARM)
+def cell(two_arm):
+    return two_arm
 
 
 # --- writer and reader ----------------------------------------------------------------------
@@ -194,7 +193,6 @@ def test_trace_round_trips_through_the_standard_reader(tmp_path, cell):
 
 
 def test_schemas_validate_what_is_recorded_and_the_3d_view(tmp_path, cell):
-    jsonschema = pytest.importorskip("jsonschema")
     path = tmp_path / "v.mcap"
     with open(path, "wb") as f:
         tw = TraceWriter(f, viz=(0.02, 0.45), bodies=cell)
@@ -465,24 +463,28 @@ def _missing(seq, times, settle_ns=SETTLE_NS) -> set[int]:
     return set(range(kept[0], kept[-1] + 1)) - set(kept) if kept else set()
 
 
-def test_record_a_real_run_then_sigterm_and_kill9(spawn, router, tmp_path):
-    from conftest import free_port
+def test_record_a_real_run_then_sigterm_and_kill9(spawn, router, zsession, tmp_path):
+    from conftest import free_port, wait_for
 
     port = free_port()
-    spawn(["sim", TWO_ARM, "--port", port, "--truth", "--connect", router], name="sim").wait_output("sim listening")
+    spawn(["sim", TWO_ARM, "--port", port, "--truth", "--connect", router], name="sim", ready=True)
     # every topic of two_arm at 500 Hz: joints polled at 500 Hz, truth at the sim's 500 Hz tick
     gw = spawn(["gateway", TWO_ARM, "--controller", f"127.0.0.1:{port}", "--rate", "500", "--connect", router], name="gateway")
     a_path, b_path = tmp_path / "a.mcap", tmp_path / "b.mcap"
     rec_a = spawn(["record", TWO_ARM, "-o", a_path, "--connect", router], name="rec-a")
     rec_b = spawn(["record", TWO_ARM, "-o", b_path, "--connect", router], name="rec-b")
-    gw.wait_output("gateway connected", timeout=30)
-    rec_a.wait_output("recorder ready", timeout=30)
-    rec_b.wait_output("recorder ready", timeout=30)
-    time.sleep(3.0)
+    gw.wait_ready()
+    rec_a.wait_ready()
+    rec_b.wait_ready()
+    seen = []  # the test's own clock at each UR5 joint state on the bus
+    sub = zsession.declare_subscriber(keys.joints(CELL, "ur5"), lambda s: seen.append(time.monotonic()))
+    wait_for(lambda: seen and seen[-1] - seen[0] >= 3.0, "3 s of joint states on the bus")
 
     kill_ns = time.time_ns()
     rec_b.kill9()
-    time.sleep(0.3)
+    n = len(seen)
+    wait_for(lambda: len(seen) - n >= 150, "A to record on past B's kill")  # 0.3 s at 500 Hz
+    sub.undeclare()
     assert rec_a.stop() == 0
     out = rec_a.output()
     assert "recorder: " in out and "joints" in out and "sim_truth" in out, out

@@ -1,31 +1,25 @@
 """`cellguard replay TRACE --check` on a real recorded run: passes untouched, fails naming the cycle when tampered."""
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 
 import pytest
 from mcap.writer import Writer
 
-from conftest import ROOT, TWO_ARM, free_port
+from conftest import ROOT, TWO_ARM, cellguard, free_port
 from services.recorder.core import read_info, read_messages
 
 
 @pytest.fixture(scope="module")
 def trace(tmp_path_factory):
     path = tmp_path_factory.mktemp("trace") / "two_arm.mcap"
-    cmd = [sys.executable, "-m", "services.cli", "run", TWO_ARM, "--record", str(path), "--duration", "8",
-           "--listen", f"tcp/127.0.0.1:{free_port()}", "--json"]
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
+    out = cellguard("run", TWO_ARM, "--record", path, "--duration", "8", "--listen", f"tcp/127.0.0.1:{free_port()}", "--json")
     assert out.returncode == 0, out.stderr[-3000:]
     return path
 
 
 def check(path, cwd=ROOT, env=None):
-    return subprocess.run([sys.executable, "-m", "services.cli", "replay", str(path), "--check"], cwd=cwd, capture_output=True,
-                          text=True, timeout=300, env=env)
+    return cellguard("replay", path, "--check", cwd=cwd, env=env)
 
 
 def test_untouched_trace_checks_equal(trace):
@@ -40,8 +34,7 @@ def test_the_trace_is_self_contained(trace, tmp_path):
     # a copy, checked from another folder with an empty cache: the cell and its tool meshes come from the trace
     copy = tmp_path / "copy.mcap"
     shutil.copy(trace, copy)
-    env = dict(os.environ, PYTHONPATH=str(ROOT), CELLGUARD_CACHE=str(tmp_path / "cache"))
-    out = check(copy, cwd=tmp_path, env=env)
+    out = check(copy, cwd=tmp_path, env={"CELLGUARD_CACHE": str(tmp_path / "cache")})
     assert out.returncode == 0, out.stderr
     assert sorted(p.name for p in (tmp_path / "cache").rglob("*.stl")) == ["gripper.stl", "welding_torch.stl"]
 
@@ -130,8 +123,7 @@ def test_check_of_a_file_that_is_not_a_trace(tmp_path):
 
 def test_trace_latency_bench_reads_every_hop_of_a_real_run(trace):
     """`cellguard bench --trace TRACE` (per-hop latency of a recorded run) on the recorded run."""
-    out = subprocess.run([sys.executable, "-m", "services.cli", "bench", "--trace", str(trace)], cwd=ROOT, capture_output=True, text=True,
-                         timeout=120)
+    out = cellguard("bench", "--trace", trace)
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.splitlines()
     for robot in ("ur5", "ur10"):

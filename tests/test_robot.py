@@ -17,13 +17,13 @@ UR5_WRIST3_AT_ZERO = np.array([0.425 + 0.39225, 0.13585 - 0.1197 + 0.093, 0.0891
 
 
 @pytest.fixture(scope="module")
-def ur5():
-    return RobotModel(load_cell(TWO_ARM).robot("ur5"))
+def ur5(two_arm):
+    return RobotModel(two_arm.robot("ur5"))
 
 
 @pytest.fixture(scope="module")
-def ur10():
-    return RobotModel(load_cell(TWO_ARM).robot("ur10"))
+def ur10(two_arm):
+    return RobotModel(two_arm.robot("ur10"))
 
 
 def test_fk_matches_hand_computed_pose(ur5):
@@ -37,8 +37,8 @@ def test_fk_matches_hand_computed_pose(ur5):
     assert np.allclose(Tp["wrist_3_link"][:3, 3], [-y, x, z], atol=1e-9)
 
 
-def test_base_pose_and_tool_on_flange(ur10):
-    cell = load_cell(TWO_ARM)
+def test_base_pose_and_tool_on_flange(ur10, two_arm):
+    cell = two_arm
     spec = cell.robot("ur10")
     T = ur10.fk(np.zeros(6))
     # the UR10 stands at x = 1 m turned by pi: its base link origin is there
@@ -80,8 +80,8 @@ def test_bad_joint_vectors(ur5):
         ur5.fk([0, 0, 0, float("nan"), 0, 0])
 
 
-def test_seven_dof_arm_loads():
-    m = RobotModel(load_cell(PANEL).robots[0])
+def test_seven_dof_arm_loads(panel):
+    m = RobotModel(panel.robots[0])
     T = m.fk(np.zeros(7))
     assert "tool" in T and len(m.joint_names) == 7
 

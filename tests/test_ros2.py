@@ -11,7 +11,6 @@ import pytest
 from conftest import TWO_ARM
 from protocol import keys
 from protocol.messages import JointState, Resume, decode, encode
-from services.common.cell import load_cell
 from services.common.foxglove_view import GREEN, RED
 from services.ros2 import rmw_zenoh as rz
 from services.ros2.core import EMPTY, JOINT_STATE, MARKER, Ros2Bridge, typestore
@@ -30,8 +29,8 @@ TOPIC_TYPES = {"joint_states": "sensor_msgs/msg/JointState", "closest": "visuali
 
 
 @pytest.fixture(scope="module")
-def cell():
-    return load_cell(TWO_ARM)
+def cell(two_arm):
+    return two_arm
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +123,7 @@ def test_a_ros2_node_lists_the_topics_and_receives_the_cells_joint_states(spawn,
     jsub = zsession.declare_subscriber(keys.all_joints(CELL), zenoh.handlers.FifoChannel(100_000))
     resumes = zsession.declare_subscriber(keys.resume(CELL, "ur5"), zenoh.handlers.FifoChannel(100))
     bridge = spawn(["ros2", TWO_ARM, "--domain", domain, "--connect", router], name="ros2")
-    bridge.wait_output("ros2 bridge ready", timeout=120)
+    bridge.wait_ready(120)
     start_controller(spawn, router, TWO_ARM)
 
     # ros2 topic list --show-types, from the liveliness tokens

@@ -10,29 +10,24 @@ import numpy as np
 import pytest
 import zenoh
 
-from conftest import SERVICE_CELL as TWO_ARM, free_port
+import factories
+from conftest import SERVICE_CELL as TWO_ARM, WAIT, cell_of, free_port
 from protocol import keys
-from protocol.messages import ControllerCommand, JointState, Override, SimTruth, decode, encode
-from services.common.cell import load_cell
+from protocol.messages import ControllerCommand, JointState, SimTruth, decode, encode
 from services.common.program import trajectory
 
 CELL = "two_arm"
 ROBOTS = ("ur5", "ur10")
-RATE = load_cell(TWO_ARM).rate_hz  # the gateway polls at the cell rate
+RATE = cell_of(TWO_ARM).rate_hz  # the gateway polls at the cell rate
 
 
 @pytest.fixture(scope="module")
-def cell():
-    return load_cell(TWO_ARM)
+def cell(service_cell):
+    return service_cell
 
 
-def make_override(robot, cycle, value, hold=False, cell=CELL, **kw):
-    f = dict(
-        cell=cell, robot=robot, cycle=cycle, stamp_ns=time.time_ns(), value=value, hold=hold, policy="constant",
-        law="linear", distance=1.0, d_min=0.02, d_max=0.45, approaching=False, reason="hold" if hold else "clear",
-    )
-    f.update(kw)
-    return Override(**f)
+def make_override(robot, cycle, value, hold=False, **kw):
+    return factories.override(robot, cycle, value, hold, stamp_ns=time.time_ns(), distance=1.0, **kw)
 
 
 class Bus:
@@ -81,7 +76,7 @@ class Bus:
                 n += 1
         return n
 
-    def wait(self, until, what: str, timeout: float = 10.0):
+    def wait(self, until, what: str, timeout: float = WAIT):
         end = time.monotonic() + timeout
         while True:
             got = self.drain()
@@ -95,6 +90,13 @@ class Bus:
     def run_for(self, seconds: float):
         end = time.monotonic() + seconds
         self.wait(lambda: time.monotonic() >= end, f"{seconds}s to pass", timeout=seconds + 1)
+
+    def collect(self, joints: int = 0, ticks: int = 0):
+        """Waits until every robot has ``joints`` more joint states and the simulator ``ticks`` more truth ticks: a window
+        of samples, however long a loaded machine takes to deliver them."""
+        n, m = len(self.joints), len(self.truth)
+        self.wait(lambda: len(self.truth) - m >= ticks and all(sum(j.robot == r for j in self.joints[n:]) >= joints for r in ROBOTS),
+                  f"{joints} joint states of each robot and {ticks} simulator ticks")
 
     def latest(self, robot) -> JointState | None:
         for js in reversed(self.joints):
@@ -113,8 +115,8 @@ def start(spawn, router, *sim_args, gateway_args=()):
     port = free_port()
     sim = spawn(["sim", TWO_ARM, "--port", port, "--truth", "--connect", router, *sim_args], name="sim")
     gw = spawn(["gateway", TWO_ARM, "--controller", f"127.0.0.1:{port}", "--connect", router, *gateway_args], name="gateway")
-    sim.wait_output("sim listening on")
-    gw.wait_output("gateway connected to")
+    sim.wait_ready()
+    gw.wait_ready()
     return port, sim, gw
 
 
@@ -210,7 +212,7 @@ def test_override_slows_the_robot_and_hold_stops_it_within_its_braking_distance(
     # 100 %: program time runs at wall-clock speed
     bus.wait(applied(1.0), "both robots running at 100 %")
     t0 = time.time_ns()
-    bus.run_for(0.3)
+    bus.collect(joints=75)  # 0.3 s at 250 Hz
     for r in ROBOTS:
         assert tau_rate(bus, seg[r], r, 1.0, t0) == pytest.approx(1.0, abs=0.01)
 
@@ -218,7 +220,7 @@ def test_override_slows_the_robot_and_hold_stops_it_within_its_braking_distance(
     bus.policy = (0.3, False)
     bus.wait(applied(0.3), "both robots at 30 %")
     t0 = time.time_ns()
-    bus.run_for(0.3)
+    bus.collect(joints=75)
     for r in ROBOTS:
         assert tau_rate(bus, seg[r], r, 0.3, t0) == pytest.approx(0.3, abs=0.01)
         ovr = [c for c in bus.commands if c.robot == r and c.value == pytest.approx(0.3)]
@@ -233,7 +235,7 @@ def test_override_slows_the_robot_and_hold_stops_it_within_its_braking_distance(
     c_hold = min(c for c, v in bus.decided.items() if v == (0.0, True))
     bus.wait(bus.state_is("HOLD"), "both robots held")
     t_held = time.time_ns()
-    bus.run_for(0.3)
+    bus.collect(ticks=150)  # 0.3 s of the simulator's 500 Hz
     t_resume = time.time_ns()
     for r in ROBOTS:
         spec = cell.robot(r)
@@ -287,7 +289,7 @@ def test_sim_killed_and_restarted_the_gateway_reconnects_and_holds_first(spawn, 
 
     connects = gw.output().count("gateway connected to")
     sim.kill9()
-    gw.wait_output("gateway lost controller", timeout=5)
+    gw.wait_output("gateway lost controller")
     bus.drain()
     last_before = max(j.cycle for j in bus.joints)
     # overrides decided before the reconnection, arriving while the controller is away
@@ -295,7 +297,7 @@ def test_sim_killed_and_restarted_the_gateway_reconnects_and_holds_first(spawn, 
         bus.pubs[r].put(encode(make_override(r, last_before, 1.0)))
     t_restart = time.time_ns()
     sim2 = spawn(["sim", TWO_ARM, "--port", port, "--truth", "--connect", router], name="sim2")
-    sim2.wait_output("sim listening on")
+    sim2.wait_ready()
     bus.wait(lambda: gw.output().count("gateway connected to") > connects, "the reconnection")
     bus.wait(lambda: all(any(not c.hold for c in bus.commands_since(t_restart, r)) for r in ROBOTS), "resume after reconnect")
     bus.wait(bus.state_is("RUN"), "both robots running again")
@@ -347,7 +349,7 @@ def test_bad_overrides_are_rejected_and_never_applied(spawn, router, zsession):
     ur5 = [j for j in bus.joints if j.robot == "ur5"]
     settled = next(i for i, j in enumerate(ur5) if j.override <= 0.5 + 1e-9 and j.state == "RUN")
     assert max(j.override for j in ur5[settled:]) <= 0.5 + 1e-9
-    assert bus.commands[-1].rejected > 50
+    bus.wait(lambda: bus.commands[-1].rejected > 50, "the gateway to count more than 50 rejected overrides")
     out = gw.output()
     for kind in ("stale", "future", "cell", "robot", "range", "malformed"):
         assert f"rejected an override ({kind})" in out, kind

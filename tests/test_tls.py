@@ -14,14 +14,13 @@ import msgspec
 import pytest
 import zenoh
 
-from conftest import ROOT, TWO_ARM, free_port
+from conftest import ROOT, TWO_ARM, WAIT, free_port, wait_for
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import ControllerCommand, JointState, Override, SimTruth, decode, encode
 from services.common.cell import load_cell
 from services.common.zenoh_io import make_config
 
-WAIT = 60.0
 MAKE_CERTS = ROOT / "deploy" / "tls" / "make-certs.sh"
 
 
@@ -117,21 +116,19 @@ def test_only_the_deciders_identity_reaches_the_gateway(spawn, certs, tmp_path):
     procs["aggregator"] = spawn(["aggregator", cell_path, *as_("aggregator")], name="aggregator")
     procs["decider"] = spawn(["decider", cell_path, *as_("decider")], name="decider")
     for p in procs.values():
-        p.wait_output("ready", WAIT)
+        p.wait_ready()
     port = free_port()
     procs["sim"] = spawn(["sim", cell_path, "--port", port, "--truth", "--start", "hold", *as_("sim")], name="sim")
-    procs["sim"].wait_output("sim listening", WAIT)
+    procs["sim"].wait_ready()
     procs["gateway"] = spawn(["gateway", cell_path, "--controller", f"127.0.0.1:{port}", *as_("gateway")], name="gateway")
-    procs["gateway"].wait_output("gateway connected", WAIT)
+    procs["gateway"].wait_ready()
 
     def wait(cond, what):
-        end = time.monotonic() + WAIT
-        while True:
+        def locked():
             with lock:
-                if cond():
-                    return
-            assert time.monotonic() < end, f"timed out waiting for {what}"
-            time.sleep(0.05)
+                return cond()
+
+        wait_for(locked, what)
 
     def lie(session, n=150, decider=None):
         """Overrides of 1.0 for the held robot, each for the newest cycle, as the decider would name them."""

@@ -2,19 +2,13 @@
 
 import json
 from pathlib import Path
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-from conftest import PANEL, ROOT, TWO_ARM
+from conftest import PANEL, TWO_ARM, cellguard
 from services.common.cell import load_cell
 from services.common.engine import Scene
-
-
-def cellguard(*args):
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
 
 
 def test_check_json_shape():

@@ -1,23 +1,15 @@
 """`cellguard view`: a PNG of the cell through the real command, its errors, and the drawing-only decimation."""
 
-import os
 import struct
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import trimesh
 
-from conftest import ROOT, TWO_ARM
+from conftest import TWO_ARM, cellguard
 from services.tools.view import DRAW_FACES, decimated, distance_rgb
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def cellguard(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=180,
-                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
 
 
 def png_size(path) -> tuple[int, int]:

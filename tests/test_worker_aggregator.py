@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from msgspec.structs import replace
 
-from conftest import PANEL, TWO_ARM
+from conftest import TWO_ARM
 from protocol.messages import DistanceReport, JointState, LinkDistance, ObstaclePose
 from services.aggregator.core import Aggregator
 from services.common.cell import load_cell
@@ -14,11 +14,6 @@ from services.common.robot import RobotModel
 from services.worker.core import Worker, parse_shard
 
 MS = 1_000_000
-
-
-@pytest.fixture(scope="module")
-def two_arm():
-    return load_cell(TWO_ARM)
 
 
 @pytest.fixture(scope="module")
@@ -79,8 +74,8 @@ def test_worker_other_robot_missing_is_unknown(two_arm, scene):
     assert not rep.other.startswith("ur10:")
 
 
-def test_dynamic_obstacle_pose_age():
-    cell = load_cell(PANEL)
+def test_dynamic_obstacle_pose_age(panel):
+    cell = panel
     w = Worker(cell, "xarm7")
     q = cell.robots[0].program.waypoints[2].q
     w.on_joints(js(cell, "xarm7", 1, q, stamp=1_000 * MS))
@@ -139,8 +134,8 @@ def test_worker_gives_witness_velocities_from_the_joints_it_used(two_arm):
     assert seen_other_robot_moving > 3
 
 
-def test_worker_gives_a_dynamic_obstacle_its_published_velocity():
-    cell = load_cell(PANEL)
+def test_worker_gives_a_dynamic_obstacle_its_published_velocity(panel):
+    cell = panel
     w = Worker(cell, "xarm7")
     q = cell.robots[0].program.waypoints[2].q
     w.on_obstacle(ObstaclePose(cell="panel", obstacle="clamp", stamp_ns=999 * MS, position=(0.37, 0.0, 0.47), velocity=(0.0, -0.3, 0.0)))
@@ -242,8 +237,8 @@ def test_another_robots_report_makes_a_silent_robots_cycle_known(two_arm):
     assert [(c.robot, c.cycle, c.complete, c.missing, c.distance) for c in late] == [("ur5", 3, False, ("0of1",), 0.0)]
 
 
-def test_a_robot_that_goes_silent_is_incomplete_once_a_deadline():
-    cell = load_cell(PANEL)
+def test_a_robot_that_goes_silent_is_incomplete_once_a_deadline(panel):
+    cell = panel
     agg = Aggregator(cell, deadline_ns=40 * MS)  # 4 cycles at 100 Hz
     out, _ = agg.on_report(report(cell, "xarm7", "0of1", 7), now_ns=0)
     assert out[0].complete
