@@ -9,7 +9,7 @@ from services.aggregator.core import Aggregator
 from services.common.cell import load_cell
 from services.decider.core import Decider
 from services.worker.core import Worker
-from test_worker_aggregator import MS, Q5, Q10, js, report, scene, two_arm  # noqa: F401  (scene, two_arm: fixtures)
+from test_worker_aggregator import MS, Q5, Q10, js, report, scene  # noqa: F401  (scene: a fixture; two_arm is conftest's)
 
 
 def same(a, b) -> bool:
