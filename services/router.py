@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import signal
-import threading
 
 from services.common.zenoh_io import DEFAULT_ENDPOINT, add_zenoh_arguments, make_config
 
@@ -46,11 +44,9 @@ def run(args) -> int:
 
         queryable = serve(session, cell)
     print(f"router listening on {', '.join(listen)}" + (f", serving cell {cell.name}" if cell else ""), flush=True)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    stop.wait()
-    from services.common.zenoh_io import shutdown_watchdog
+    from services.common.zenoh_io import shutdown_watchdog, stop_flag
+
+    stop_flag().wait()
 
     with shutdown_watchdog("router"):
         if queryable is not None:

@@ -8,7 +8,7 @@ import sys
 import time
 
 from services.common.cliargs import positive
-from services.common.zenoh_io import add_zenoh_arguments
+from services.common.zenoh_io import add_zenoh_arguments, warn
 
 MAX_CATCH_UP = 50  # ticks run back to back after a stall before the rest are skipped
 
@@ -35,10 +35,6 @@ def _rate(s: str) -> float:
     return v
 
 
-def _log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def run(args: argparse.Namespace) -> int:
     from protocol import keys
     from services.common.cell import CellError, load_cell
@@ -58,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     sim = ControllerSim(cell, tick_hz=args.tick_hz, ramp=args.override_ramp, start_held=args.start == "hold")
     # select() takes microsecond timeouts; epoll's are milliseconds, too coarse for a 2 ms tick.
     sel = selectors.SelectSelector()
-    server = LineServer(sel, sim.handle_line, _log)
+    server = LineServer(sel, sim.handle_line, warn)
     svc = Service("sim", args)
     clock = svc.clock
     svc.alive(cell.name)
@@ -89,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
                 svc.out.put(truth_key, sim.truth(), block=True)
             n += 1
             if n >= MAX_CATCH_UP:
-                _log(f"sim stalled for {(now - sim.time_ns) / 1e6:.0f} ms: robots paused, ticks skipped")
+                warn(f"sim stalled for {(now - sim.time_ns) / 1e6:.0f} ms: robots paused, ticks skipped")
                 sim.resync(now)
                 break
         if play_obstacles and now >= next_pose:

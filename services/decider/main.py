@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 import msgspec
 
 from protocol.messages import LAWS, POLICIES, POLICY_OFF
 from services.common.cliargs import non_negative, positive
-from services.common.zenoh_io import add_zenoh_arguments
+from services.common.zenoh_io import add_zenoh_arguments, warn
 from services.decider.core import APPROACH, DEADBAND
 
 WAKE_S = 0.002  # longest the loop waits with nothing to read: bounds the jitter of deadline HOLDs
@@ -39,10 +38,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
 
 
-def _err(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def run(args: argparse.Namespace) -> int:
     from protocol import keys
     from protocol.errors import ProtocolError
@@ -57,13 +52,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         cell = load_cell(args.cell)
     except CellError as exc:
-        _err(f"error: {exc}")
+        warn(f"error: {exc}")
         return 2
     try:
         core = Decider(cell, args.policy, args.law, approach=args.approach, deadband=args.deadband,
                        deadline_s=args.deadline, max_age_s=args.max_age)
     except ValueError as exc:
-        _err(f"error: {exc}")
+        warn(f"error: {exc}")
         return 2
 
     svc = Service("decider", args)

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import threading
 import time
 
-from services.common.zenoh_io import add_zenoh_arguments
+from services.common.zenoh_io import add_zenoh_arguments, warn
 
 BATCH = 2000  # samples handled per turn before the loop looks at new subscribers and the stop flag
 WAIT_S = 0.05
@@ -30,10 +29,6 @@ def _port(s: str) -> int:
     return int(s)
 
 
-def _err(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def run(args: argparse.Namespace) -> int:
     from services.common.cell import CellError
     from services.common.cellshare import service_cell
@@ -41,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         cell, session = service_cell(args)
     except CellError as exc:
-        _err(f"error: {exc}")
+        warn(f"error: {exc}")
         return 2
     import foxglove
 
@@ -61,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         server = foxglove.start_server(name=f"cellguard {cell.name}", host=args.host, port=args.port, context=ctx,
                                        server_listener=Listener())
     except Exception as exc:  # the port is taken, the address is not ours
-        _err(f"error: cannot start the Foxglove WebSocket server on {args.host}:{args.port}: {exc}")
+        warn(f"error: cannot start the Foxglove WebSocket server on {args.host}:{args.port}: {exc}")
         if session is not None:
             session.close()
         return 1

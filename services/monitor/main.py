@@ -7,7 +7,7 @@ import shutil
 import sys
 import time
 
-from services.common.zenoh_io import add_zenoh_arguments
+from services.common.zenoh_io import add_zenoh_arguments, warn
 
 IDLE_S = 0.005
 BATCH = 2000
@@ -35,10 +35,6 @@ def _seconds(s: str) -> float:
     return v
 
 
-def _err(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def run(args: argparse.Namespace) -> int:
     from protocol import keys
     from protocol.errors import ProtocolError
@@ -50,20 +46,20 @@ def run(args: argparse.Namespace) -> int:
         try:
             cell = load_cell(args.cell)
         except CellError as exc:
-            _err(f"error: {exc}")
+            warn(f"error: {exc}")
             return 2
         if args.cell_name and args.cell_name != cell.name:
-            _err(f"error: --cell-name {args.cell_name} differs from the cell file's name {cell.name}")
+            warn(f"error: --cell-name {args.cell_name} differs from the cell file's name {cell.name}")
             return 2
         name, robots = cell.name, tuple(r.id for r in cell.robots)
     elif args.cell_name:
         try:
             name = keys.check_id("cell", args.cell_name)
         except ProtocolError as exc:
-            _err(f"error: --cell-name: {exc}")
+            warn(f"error: --cell-name: {exc}")
             return 2
     else:
-        _err("error: give a CELL file or --cell-name NAME")
+        warn("error: give a CELL file or --cell-name NAME")
         return 2
 
     import zenoh

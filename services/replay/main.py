@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 
 from services.common.cliargs import non_negative
-from services.common.zenoh_io import add_zenoh_arguments
+from services.common.zenoh_io import add_zenoh_arguments, warn
 
 SLEEP_MAX_S = 0.05  # longest single sleep, so a stop signal is seen promptly
 LINGER_S = 0.2  # after the last put, before closing: lets the transport deliver what it still queues
@@ -47,10 +46,6 @@ def _parsed(topic: str):
         return None
 
 
-def _err(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def run(args: argparse.Namespace) -> int:
     if args.check:
         from services.common.cell import CellError
@@ -60,10 +55,10 @@ def run(args: argparse.Namespace) -> int:
         try:
             result = check(args.file)
         except Mismatch as exc:
-            _err(f"replay --check: difference on {exc.key} at cycle {exc.cycle}: {exc.what}")
+            warn(f"replay --check: difference on {exc.key} at cycle {exc.cycle}: {exc.what}")
             return 1
         except (CellError, TraceError, OSError) as exc:
-            _err(f"error: {exc}")
+            warn(f"error: {exc}")
             return 2
         print(result.line(), flush=True)
         return 0
@@ -77,22 +72,22 @@ def run(args: argparse.Namespace) -> int:
     from services.replay.core import Pacer, Selection, Tally, channel_encoding, channel_kind, parse_replace
 
     if not os.path.isfile(args.file):
-        _err(f"error: {args.file}: no such file")
+        warn(f"error: {args.file}: no such file")
         return 2
     try:
         drop = parse_replace(args.replace)
     except ValueError as exc:
-        _err(f"error: --replace: {exc}")
+        warn(f"error: --replace: {exc}")
         return 2
     try:
         sel = Selection(args.only, drop)
     except Exception as exc:  # zenoh says what is wrong with the expression
-        _err(f"error: --only: invalid key expression ({exc})")
+        warn(f"error: --only: invalid key expression ({exc})")
         return 2
     try:
         channels = read_channels(args.file)
     except TraceError as exc:
-        _err(f"error: {args.file}: {exc}")
+        warn(f"error: {args.file}: {exc}")
         return 2
 
     svc = Service("replay", args)
@@ -141,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
             pub.put(msg.data)
             tally.add(msg.log_time, True)
     except TraceError as exc:
-        _err(f"error: {args.file}: {exc}")
+        warn(f"error: {args.file}: {exc}")
         return 2
     finally:
         if tally.sent:

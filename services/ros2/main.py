@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
-from services.common.zenoh_io import add_zenoh_arguments
+from services.common.zenoh_io import add_zenoh_arguments, warn
 
 BATCH = 2000
 WAIT_S = 0.05
@@ -30,10 +29,6 @@ def _domain(s: str) -> int:
     return int(s)
 
 
-def _err(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def run(args: argparse.Namespace) -> int:
     domain = args.domain
     if domain is None:
@@ -41,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             domain = _domain(env) if env else 0
         except argparse.ArgumentTypeError as exc:
-            _err(f"error: ROS_DOMAIN_ID: {exc}")
+            warn(f"error: ROS_DOMAIN_ID: {exc}")
             return 2
     from services.common.cell import CellError
     from services.common.cellshare import service_cell
@@ -53,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
 
         bridge = Ros2Bridge(cell)
     except (CellError, ValueError) as exc:
-        _err(f"error: {exc}")
+        warn(f"error: {exc}")
         if session is not None:
             session.close()
         return 2

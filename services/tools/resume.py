@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 
 from services.common.cliargs import positive
-from services.common.zenoh_io import add_zenoh_arguments
+from services.common.zenoh_io import add_zenoh_arguments, warn
 
 RESEND_S = 0.25  # the request is resent (same stamp: the decider acts once) until released or timed out
 FIRST_OVERRIDE_S = 2.0  # how long to wait for the robot's current override before asking
@@ -20,10 +19,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="how long to wait for the robot's override to show the release (default 3)")
     p.add_argument("--source", metavar="NAME", help="who asks, recorded with the request (default cellguard-resume@<host>-<pid>)")
     add_zenoh_arguments(p)
-
-
-def _err(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def _describe(ov) -> str:
@@ -43,10 +38,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         cell = load_cell(args.cell)
     except CellError as exc:
-        _err(f"error: {exc}")
+        warn(f"error: {exc}")
         return 2
     if args.robot not in {r.id for r in cell.robots}:
-        _err(f"error: cell {cell.name!r} has no robot {args.robot!r} (robots: {', '.join(r.id for r in cell.robots)})")
+        warn(f"error: cell {cell.name!r} has no robot {args.robot!r} (robots: {', '.join(r.id for r in cell.robots)})")
         return 2
     robot = args.robot
     session = open_session(args)
@@ -54,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     sub = session.declare_subscriber(keys.override(cell.name, robot), zenoh.handlers.FifoChannel(1024))
     try:
         if not _decider_alive(session, keys, cell.name):
-            _err(f"error: no decider is running for cell {cell.name} (no {keys.prefix(cell.name)}/alive/decider/* token)")
+            warn(f"error: no decider is running for cell {cell.name} (no {keys.prefix(cell.name)}/alive/decider/* token)")
             return 1
 
         def next_override(until: float):
@@ -72,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         end = time.monotonic() + args.timeout
         current = next_override(min(end, time.monotonic() + FIRST_OVERRIDE_S))
         if current is None:
-            _err(f"{robot}: no override from the decider within {FIRST_OVERRIDE_S:g} s (is the cell's pipeline running?)")
+            warn(f"{robot}: no override from the decider within {FIRST_OVERRIDE_S:g} s (is the cell's pipeline running?)")
             return 1
         if not current.hold:
             print(f"{robot} is not held: {_describe(current)}", flush=True)
@@ -91,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
             if not ov.hold:
                 print(f"{robot} released: {_describe(ov)}", flush=True)
                 return 0
-        _err(f"{robot} still held after {args.timeout:g} s: {_describe(last)}")
+        warn(f"{robot} still held after {args.timeout:g} s: {_describe(last)}")
         return 1
     finally:
         try:
