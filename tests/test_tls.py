@@ -151,9 +151,12 @@ def test_only_the_deciders_identity_reaches_the_gateway(spawn, certs, tmp_path):
         wait(lambda: len(seen["truth"]) > 10, "the simulator's truth")
         # a valid certificate of another identity: its overrides (even naming the real decider) never reach the gateway
         t0 = time.time_ns()
+        # (before it, at start-up, the decider's deadline HOLD of a robot not yet heard of names cycle 0 before the
+        # gateway's first cycle: refused as "future", which is the gateway's own check, not the forger's doing)
+        before = len(procs["gateway"].output())
         lie(mon)
         time.sleep(0.5)
-        gw_log = procs["gateway"].output()
+        gw_log = procs["gateway"].output()[before:]
         assert "rejected an override" not in gw_log and "two deciders" not in gw_log, gw_log[-2000:]
         with lock:
             mine = [c for c in seen["commands"] if c.robot == held]
