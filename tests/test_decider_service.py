@@ -56,9 +56,9 @@ class Overrides:
 class Pump:
     """Publishes one robot's Closest at a steady rate from a thread; distance/speed/completeness can be changed on the fly."""
 
-    def __init__(self, session, robot="ur5", period=0.02, key=None):
+    def __init__(self, session, robot="ur5", period=0.02, key=None, **fields):
         self.pub = session.declare_publisher(key or keys.closest(CELL, robot))
-        self.robot, self.period = robot, period
+        self.robot, self.period, self.fields = robot, period, fields
         self.d, self.speed, self.complete = 1.0, 0.0, True
         self.cycle = 0
         self._stop = threading.Event()
@@ -78,7 +78,7 @@ class Pump:
     def _run(self):
         while not self._stop.is_set():
             self.cycle += 1
-            self.pub.put(encode(closest(self.d, self.speed, self.cycle, self.robot, self.complete)))
+            self.pub.put(encode(closest(self.d, self.speed, self.cycle, self.robot, self.complete, **self.fields)))
             self._stop.wait(self.period)
 
     def stop(self):
@@ -109,6 +109,27 @@ def pumps(zsession):
 
 def start_decider(spawn, router, *extra, cell=TWO_ARM):
     return spawn(["decider", cell, "--connect", router, *extra], name="decider", ready=True)
+
+
+def test_a_late_robot_is_decided_on_the_motion_bound_then_held_at_the_late_deadline(spawn, router, overrides, pumps):
+    """Closest with speed bounds (max_speed, max_self_speed) for both robots, then ur5's stop: it is decided "late" on
+    the motion bound (far from everything: not slowed, not held, never faster), then held once its good data is
+    older than the late deadline."""
+    start_decider(spawn, router, "--max-age", "5")
+    p5 = pumps(robot="ur5", period=0.004, max_speed=0.3, max_self_speed=0.1)
+    pumps(robot="ur10", period=0.004, max_speed=0.3, max_self_speed=0.1)
+    c = p5.set(d=1.0)
+    overrides.wait(lambda o: o.cycle >= c and o.reason == "clear", what="clear")
+    time.sleep(0.3)
+    p5.stop()
+    t_stop = time.time_ns()
+    before = overrides.of()[-1]  # the last decision on data
+    held = overrides.wait(lambda o: o.hold and o.reason == "deadline", since_ns=t_stop, what="the deadline HOLD")
+    late = [o for o in overrides.of(since_ns=t_stop) if o.reason == "late" and o.stamp_ns < held.stamp_ns]
+    assert late and not any(o.hold for o in late), [(o.reason, o.hold) for o in overrides.of(since_ns=t_stop)][:20]
+    assert all(o.value <= before.value for o in overrides.of(since_ns=t_stop))
+    assert all(0.0 < o.distance < 1.0 and o.distance > o.d_max for o in late)  # the bound shrinks, still clear
+    assert held.cycle == late[-1].cycle  # the last cycle heard of
 
 
 def manual_cell(tmp_path) -> str:
