@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import signal
 import threading
 import time
@@ -123,11 +124,14 @@ def test_a_late_robot_is_decided_on_the_motion_bound_then_held_at_the_late_deadl
     time.sleep(0.3)
     p5.stop()
     t_stop = time.time_ns()
-    before = overrides.of()[-1]  # the last decision on data
     held = overrides.wait(lambda o: o.hold and o.reason == "deadline", since_ns=t_stop, what="the deadline HOLD")
     late = [o for o in overrides.of(since_ns=t_stop) if o.reason == "late" and o.stamp_ns < held.stamp_ns]
     assert late and not any(o.hold for o in late), [(o.reason, o.hold) for o in overrides.of(since_ns=t_stop)][:20]
-    assert all(o.value <= before.value for o in overrides.of(since_ns=t_stop))
+    seq = overrides.of()
+    first = seq.index(late[0])
+    run = [seq[first - 1]] + list(itertools.takewhile(lambda o: o.reason == "late", seq[first:]))
+    values = [o.value for o in run]  # the last decision on data, then the run of late ones
+    assert all(b <= a for a, b in zip(values, values[1:])), values  # never faster
     assert all(0.0 < o.distance < 1.0 and o.distance > o.d_max for o in late)  # the bound shrinks, still clear
     assert held.cycle == late[-1].cycle  # the last cycle heard of
 
