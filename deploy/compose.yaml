@@ -12,7 +12,7 @@
 # (dockerd --iptables=false keeps the host's FORWARD policy as it is).
 x-service: &service
   image: cellguard:latest
-  restart: on-failure  # e.g. a worker that started before the router could serve the cell
+  restart: on-failure  # a crash comes back (the test fails on any restart); a service that starts before the router serves the cell waits up to 20 s for it
   extra_hosts:
     - "router:${CELL_NET:-10.233.0}.2"
     - "sim:${CELL_NET:-10.233.0}.3"

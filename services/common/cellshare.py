@@ -87,14 +87,31 @@ def serve(session, cell: Cell):
     return session.declare_queryable(key, on_query)
 
 
-def fetch(session, cell_name: str, timeout_s: float = 5.0) -> Cell:
-    """Get a cell bundle from whoever serves it; CellError when nobody answers in time."""
+FETCH_TIMEOUT_S = 20.0  # a service started with the router (containers, a launcher) waits this long for the cell
+ASK_S = 1.0  # each question's own wait
+
+
+def fetch(session, cell_name: str, timeout_s: float = FETCH_TIMEOUT_S) -> Cell:
+    """Get a cell bundle from whoever serves it, asking again every ASK_S until ``timeout_s``: a service that starts
+    before the router serves the cell waits for it. CellError when nobody answers in time."""
+    import sys
+    import time
 
     key = cell_description(cell_name)
-    replies = session.get(key, timeout=timeout_s)
-    for reply in replies:
-        if reply.ok is not None:
-            return unbundle(reply.ok.payload.to_bytes())
+    end = time.monotonic() + timeout_s
+    said = False
+    while True:
+        t0 = time.monotonic()
+        for reply in session.get(key, timeout=max(min(ASK_S, end - t0), 0.01)):
+            if reply.ok is not None:
+                return unbundle(reply.ok.payload.to_bytes())
+        now = time.monotonic()
+        if now >= end:
+            break
+        if not said:
+            print(f"waiting for the cell on {key} (up to {timeout_s:g} s)", file=sys.stderr, flush=True)
+            said = True
+        time.sleep(max(min(ASK_S - (now - t0), end - now), 0.0))  # no answer at once (no route yet): ask again in a while
     raise CellError(f"no answer on {key} within {timeout_s:g} s: is `cellguard run` (or `cellguard router --cell FILE`) running and reachable?")
 
 
