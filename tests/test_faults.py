@@ -152,7 +152,7 @@ def test_a_worker_host_unplugged_holds_its_robot_and_heals_by_itself(spawn, host
     ev = Events(hosts.prefix("a"), f"tcp/{hosts.addr['a']}:{PORT}", "two_arm", tmp_path / "watch-a.log")
     try:
         running(ev, "ur10", what="before the cut")
-        # unplugged for longer than Zenoh's lease (10 s): the sessions to host b end, and must come back on their own
+        # unplugged for 2.5x Zenoh's lease (10 s): the sessions to host b end on both sides, and must come back on their own
         hosts.link("b", up=False)
         cut = time.monotonic()
         inc = ev.wait(lambda e: e["kind"] == "Closest" and e["robot"] == "ur10" and not e["complete"], since=cut, what="ur10 incomplete")
@@ -165,7 +165,7 @@ def test_a_worker_host_unplugged_holds_its_robot_and_heals_by_itself(spawn, host
         assert inc["missing"] == ["0of1"]
         # the aggregator's deadline is 4 cycles (40 ms) after the cycle was first heard of; the rest is this loaded machine
         assert hold["t"] - cut < 1.0, hold["t"] - cut
-        time.sleep(11.5)
+        time.sleep(25.0)  # well past the lease on both ends (an end still inside it when the cable is back keeps a half-open session)
         during = [e for e in ev.of("Override", since=hold["t"], robot="ur10")]
         assert during and all(e["hold"] for e in during)  # held all along, by every decision
         assert ev.of("Closest", since=cut + 2, robot="ur5", complete=True)  # the other robot's loop went on
