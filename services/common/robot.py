@@ -111,7 +111,7 @@ class RobotModel:
         self._meshes: dict[str, trimesh.Trimesh] | None = None
         self._self_excluded: dict[tuple[str, str], str] | None = None
         self._factors = [_joint_factors(j) for j in self._chain]
-        self._speed_terms: list[tuple[str, list[tuple[int, bool, float]], np.ndarray, float]] | None = None
+        self._speed_terms: tuple | None = None  # (bodies, self pairs) for speed_bounds, built on first use
 
     def _joint_ancestors(self) -> dict[str, list[int]]:
         """For each link, the indices in the chain of the moving joints between the root and it."""
@@ -297,34 +297,40 @@ class RobotModel:
                 v = np.asarray(mesh.vertices, dtype=float)
                 c = (v.min(axis=0) + v.max(axis=0)) / 2
                 r = float(np.max(np.linalg.norm(v - c, axis=1))) * (1 + 1e-12)
-                joints = [(k, self._chain[k].kind == "revolute", abs(self._chain[k].multiplier)) for k in self._ancestors[ln]]
+                # per moving joint above the body: (chain index, q index, |multiplier|, origin frame or None if prismatic)
+                joints = [(k, self._chain[k].index, abs(self._chain[k].multiplier),
+                           self._chain[k].child if self._chain[k].kind == "revolute" else None) for k in self._ancestors[ln]]
                 bodies.append((ln, joints, c, r))
             slot = {ln: i for i, (ln, _, _, _) in enumerate(bodies)}
             pairs = []
             for a, b in self.self_pairs:
                 ka, kb = set(self._ancestors[a]), set(self._ancestors[b])
-                pairs.append((slot[a], tuple(sorted(ka - kb)), slot[b], tuple(sorted(kb - ka))))
+                # positions, within each body's joint list, of the joints above only that body
+                only_a = tuple(i for i, j in enumerate(bodies[slot[a]][1]) if j[0] not in kb)
+                only_b = tuple(i for i, j in enumerate(bodies[slot[b]][1]) if j[0] not in ka)
+                pairs.append((slot[a], only_a, slot[b], only_b))
             self._speed_terms = (bodies, pairs)
         bodies, pairs = self._speed_terms
-        terms: list[dict[int, float]] = []
+        sqrt = math.sqrt
+        terms: list[list[float]] = []
         best = 0.0
         for ln, joints, c, r in bodies:
             T = poses[ln]
             cx = T[0, 0] * c[0] + T[0, 1] * c[1] + T[0, 2] * c[2] + T[0, 3]
             cy = T[1, 0] * c[0] + T[1, 1] * c[1] + T[1, 2] * c[2] + T[1, 3]
             cz = T[2, 0] * c[0] + T[2, 1] * c[1] + T[2, 2] * c[2] + T[2, 3]
-            per: dict[int, float] = {}
-            for k, revolute, mult in joints:
-                rate = abs(float(qd[self._chain[k].index])) * mult
-                if revolute:
-                    o = poses[self._chain[k].child]  # the joint's origin is where its child frame has it
-                    per[k] = rate * (math.sqrt((cx - o[0, 3]) ** 2 + (cy - o[1, 3]) ** 2 + (cz - o[2, 3]) ** 2) + r)
+            per = []
+            for _, qi, mult, frame in joints:
+                rate = abs(float(qd[qi])) * mult
+                if frame is not None:
+                    o = poses[frame]  # the joint's origin is where its child frame has it
+                    per.append(rate * (sqrt((cx - o[0, 3]) ** 2 + (cy - o[1, 3]) ** 2 + (cz - o[2, 3]) ** 2) + r))
                 else:
-                    per[k] = rate
+                    per.append(rate)
             terms.append(per)
-            best = max(best, sum(per.values()))
+            best = max(best, sum(per))
         closing = 0.0
         for ia, only_a, ib, only_b in pairs:
             ta, tb = terms[ia], terms[ib]
-            closing = max(closing, sum(ta[k] for k in only_a) + sum(tb[k] for k in only_b))
+            closing = max(closing, sum(ta[i] for i in only_a) + sum(tb[i] for i in only_b))
         return best, closing
