@@ -76,19 +76,27 @@ def run(args: argparse.Namespace) -> int:
         for ov in overrides:
             svc.out.put(override_keys[ov.robot], msgspec.structs.replace(ov, decider=me))
 
-    def on_closest(sample) -> None:
+    def decoded(sample, cls):
+        """(key, parsed key, now, message) of a sample of ``cls`` for this cell; None when refused (malformed, another cell).
+        The robot's deadline keeps running on a refusal: bad data ends in HOLD "deadline", never in a speed-up."""
         key = str(sample.key_expr)
         now = clock()
         try:
             k = keys.parse(key)
-            msg = decode(sample.payload.to_bytes(), Closest)
+            msg = decode(sample.payload.to_bytes(), cls)
         except ProtocolError as exc:
-            # The robot's deadline keeps running: bad data ends in HOLD "deadline", never in a speed-up.
             reject("malformed", key, str(exc), now)
-            return
+            return None
         if msg.cell != cell.name:
-            reject("cell", key, f"Closest for cell {msg.cell!r}; this decider serves {cell.name!r}", now)
-        elif msg.robot != k.robot or msg.robot not in override_keys:
+            reject("cell", key, f"{cls.__name__} for cell {msg.cell!r}; this decider serves {cell.name!r}", now)
+            return None
+        return key, k, now, msg
+
+    def on_closest(sample) -> None:
+        if (got := decoded(sample, Closest)) is None:
+            return
+        key, k, now, msg = got
+        if msg.robot != k.robot or msg.robot not in override_keys:
             reject("robot", key, f"Closest for robot {msg.robot!r} on the key of {k.robot!r} (cell robots: {', '.join(core.robots)})", now)
         elif msg.cycle < (ahead.newest(msg.robot) or 0):
             reject("old", key, f"Closest of {msg.robot} for cycle {msg.cycle} after cycle {ahead.newest(msg.robot)}", now)
@@ -121,16 +129,10 @@ def run(args: argparse.Namespace) -> int:
         publish(res)
 
     def on_joints(sample) -> None:
-        key = str(sample.key_expr)
-        now = clock()
-        try:
-            msg = decode(sample.payload.to_bytes(), JointState)
-        except ProtocolError as exc:
-            reject("malformed", key, str(exc), now)
+        if (got := decoded(sample, JointState)) is None:
             return
-        if msg.cell != cell.name:
-            reject("cell", key, f"JointState for cell {msg.cell!r}; this decider serves {cell.name!r}", now)
-        elif msg.robot not in override_keys:
+        key, _, now, msg = got
+        if msg.robot not in override_keys:
             reject("robot", key, f"JointState for robot {msg.robot!r} (cell robots: {', '.join(core.robots)})", now)
         else:
             publish(core.on_joints(msg, now))
