@@ -5,7 +5,9 @@ schema_version, another cell or robot (or a key no robot has), NaN and infinitie
 literals too), oversized, or a well-formed message of a cycle long past or far ahead (stamps
 for poses and resume requests). Each targets the keys one service listens to: the gateway's
 overrides, the workers' joints and obstacle poses, the aggregator's distance reports, the
-decider's closest and resume keys; the recorder hears them all.
+decider's closest and resume keys; the recorder hears them all. A joints input is a CellJoints
+holding one spoilt JointState (or a good one, and the message's own cell or version spoilt; or
+another robot named twice; or the whole cycle long past or far ahead).
 
     python bench/fuzz_services.py [CELL] [--count N] [--rate HZ] [--seed S] [--json]
         starts a cell (router, sim, gateway, workers, aggregator, decider, recorder) in which the
@@ -25,7 +27,6 @@ import json
 import os
 import random
 import re
-import signal
 import sys
 import tempfile
 import threading
@@ -39,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 import msgspec  # noqa: E402
 
 from protocol import keys  # noqa: E402
-from protocol.messages import MAX_PAYLOAD, SCHEMA_VERSION, TYPE_OF_KIND  # noqa: E402
+from protocol.messages import MAX_PAYLOAD, SCHEMA_VERSION, TYPE_OF_KIND, JointState  # noqa: E402
 
 MUTATIONS = ("not_json", "wrong_type", "range", "schema", "cell", "robot", "nonfinite", "oversized", "old", "future")
 # oversized payloads cost every subscriber (and the trace) their size: fewer of them
@@ -112,8 +113,31 @@ class Inputs:
         key, msg = self._template(kind, who)
         if mutation == "robot":
             key, msg = self._other_robot(kind, who, key, msg)
-            return service, mutation, key, _dumps(msg)
-        return service, mutation, key, getattr(self, "_" + mutation)(kind, msg)
+            payload = _dumps(msg)
+        elif kind == "joints" and mutation in ("schema", "cell") and self.rng.random() < 0.5:
+            return service, mutation, key, self._cell_joints(who, _dumps(msg), mutation, outer=True)  # the message's own field
+        else:
+            payload = getattr(self, "_" + mutation)(kind, msg)
+        if kind == "joints":
+            payload = self._cell_joints(who, payload, mutation)
+        return service, mutation, key, payload
+
+    def _cell_joints(self, who: str, element: bytes, mutation: str, outer: bool = False) -> bytes:
+        """The CellJoints that carries ``element``, the spoilt JointState of ``who``, alone: a good element beside it
+        would be taken (the storm would move the robots); with ``outer``, ``element`` is good and the message's own cell
+        or schema_version is spoilt instead. Another robot's joints (mutation "robot") come twice: a robot named twice."""
+        c, cycle, version = self.cell.name, self.newest(who), SCHEMA_VERSION
+        if mutation in ("old", "future"):
+            # the whole cycle long past or far ahead: the services' cycle checks see it, not the message's own check
+            cycle = json.loads(element)["cycle"]
+        parts = [element]
+        if mutation == "robot" and json.loads(element)["robot"] != GHOST:
+            parts.append(element)
+        if outer and mutation == "cell":
+            c = json.loads(self._cell("joints", {"cell": c}))["cell"]
+        elif outer:
+            version = json.loads(self._schema("joints", {}))["schema_version"]
+        return b'{"schema_version":%s,"cell":%s,"cycle":%d,"robots":[%s]}' % (_dumps(version), _dumps(c), cycle, b",".join(parts))
 
     # valid messages of the current cycle, to be spoilt --------------------------------------
     def _template(self, kind: str, who) -> tuple[str, dict]:
@@ -124,10 +148,10 @@ class Inputs:
         if kind == "override":
             return keys.override(c, r), dict(cell=c, robot=r, cycle=cycle, stamp_ns=now, value=1.0, hold=False, policy="fuzz", law="linear",
                                              distance=1.0, d_min=0.02, d_max=0.45, approaching=False, reason="clear")
-        if kind == "joints":
+        if kind == "joints":  # the robot's JointState in the cycle's CellJoints (see _cell_joints)
             n = self.joints[r]
-            return keys.joints(c, r), dict(cell=c, robot=r, cycle=cycle, stamp_ns=now, received_ns=now, positions=[0.1] * n,
-                                           velocities=[0.0] * n, override=1.0, state="RUN")
+            return keys.joints(c), dict(schema_version=SCHEMA_VERSION, cell=c, robot=r, cycle=cycle, stamp_ns=now, received_ns=now,
+                                        positions=[0.1] * n, velocities=[0.0] * n, override=1.0, state="RUN")
         if kind == "obstacle_pose":
             return keys.obstacle_pose(c, who), dict(cell=c, obstacle=who, stamp_ns=now, position=[0.5, 0.5, 0.5], orientation=[0.0, 0.0, 0.0, 1.0],
                                                     velocity=zero)
@@ -214,13 +238,14 @@ class Inputs:
         return _dumps(m)
 
     def _other_robot(self, kind, who, key, msg) -> tuple[str, dict]:
-        """A well-formed message for a robot the cell does not have, on its key, or another robot's on this robot's key."""
+        """A well-formed message for a robot the cell does not have, on its key, or another robot's on this robot's key
+        (joints: a robot the cell does not have, or another robot named twice, in the cycle's CellJoints)."""
         m = dict(msg)
         c = self.cell.name
         r = who if isinstance(who, str) else who[0]
         if kind == "resume" or self.rng.random() < 0.5 or len(self.robots) < 2:
             m["robot" if kind != "obstacle_pose" else "obstacle"] = GHOST
-            key = {"override": keys.override(c, GHOST), "joints": keys.joints(c, GHOST), "obstacle_pose": keys.obstacle_pose(c, GHOST),
+            key = {"override": keys.override(c, GHOST), "joints": keys.joints(c), "obstacle_pose": keys.obstacle_pose(c, GHOST),
                    "distance": keys.distance(c, r, "7of9"), "closest": keys.closest(c, GHOST), "resume": keys.resume(c, GHOST)}[kind]
             if kind == "distance":
                 m["robot"], m["shard"] = r, "7of9"
@@ -283,7 +308,7 @@ def _required(cls) -> list[str]:
     return [f.encode_name for f in msgspec.structs.fields(cls) if f.required]
 
 
-_REQUIRED = {kind: _required(cls) for kind, cls in TYPE_OF_KIND.items()}
+_REQUIRED = {kind: _required(cls) for kind, cls in TYPE_OF_KIND.items()} | {"joints": _required(JointState)}  # a joints input spoils an element
 
 
 def _dumps(obj) -> bytes:
@@ -336,7 +361,7 @@ def fuzz(cell, endpoint: str, count: int, rate: float, seed: int, settle_s: floa
     """Send ``count`` bad inputs to the running cell at ``endpoint``; what was sent, and which services went away."""
     import zenoh
 
-    from protocol.messages import JointState, decode
+    from protocol.messages import CellJoints, decode
     from services.common.zenoh_io import make_config
 
     z = zenoh.open(make_config(None, [endpoint], [], "peer"))
@@ -344,13 +369,14 @@ def fuzz(cell, endpoint: str, count: int, rate: float, seed: int, settle_s: floa
 
     def on_joints(s):
         try:
-            js = decode(s.payload.to_bytes(), JointState)
+            m = decode(s.payload.to_bytes(), CellJoints)
         except Exception:
             return
-        newest[js.robot] = max(newest[js.robot], js.cycle)
+        for js in m.robots:
+            newest[js.robot] = max(newest[js.robot], js.cycle)
 
     # our own puts never count as the cell's newest cycle
-    sub = z.declare_subscriber(keys.all_joints(cell.name), on_joints, allowed_origin=zenoh.Locality.REMOTE)
+    sub = z.declare_subscriber(keys.joints(cell.name), on_joints, allowed_origin=zenoh.Locality.REMOTE)
     alive: dict[str, bool] = {}
     lock = threading.Lock()
 
@@ -484,7 +510,7 @@ def run_cell(cell_path: str, count: int, rate: float, seed: int, record: str | N
     moved = [c for c in cmds if not c.hold]
     if moved:
         crashes.append(f"{held} was sent {len(moved)} commands that were not HOLD, e.g. {moved[0]}")
-    q = [decode(b, SimTruth).robots[held] for b in truth]
+    q = [t.robots[held] for b in truth for t in decode(b, SimTruth).ticks]
     drift = max((max(abs(a - b) for a, b in zip(x, q[0])) for x in q), default=0.0)
     if drift > 1e-9:
         crashes.append(f"{held} moved by {drift:.3g} rad while held")

@@ -28,8 +28,9 @@ def everything(cell: str) -> str:
     return f"{prefix(cell)}/**"
 
 
-def joints(cell: str, robot: str) -> str:
-    return f"{prefix(cell)}/robot/{check_id('robot', robot)}/joints"
+def joints(cell: str) -> str:
+    """Every robot's joints of one gateway cycle (CellJoints): one key, one message a cycle for the whole cell."""
+    return f"{prefix(cell)}/joints"
 
 
 def shard_name(k: int, n: int) -> str:
@@ -108,10 +109,6 @@ def cell_description(cell: str) -> str:
     return f"{prefix(cell)}/cell"
 
 
-def all_joints(cell: str) -> str:
-    return f"{prefix(cell)}/robot/*/joints"
-
-
 def all_distances(cell: str, robot: str | None = None) -> str:
     who = "*" if robot is None else check_id("robot", robot)
     return f"{prefix(cell)}/robot/{who}/distance/*"
@@ -156,14 +153,14 @@ KINDS = ("joints", "distance", "closest", "override", "command", "resume", "obst
 
 # Key kind -> (who puts it, what it is): the README's key table is generated from this (protocol.describe).
 ABOUT: dict[str, tuple[str, str]] = {
-    "joints": ("gateway", "one robot's joints at one controller cycle"),
+    "joints": ("gateway", "every robot's joints at one controller cycle, one message a cycle"),
     "distance": ("worker", "one shard's minimum distance of a robot's links at one cycle"),
     "closest": ("aggregator", "a robot's closest link at one cycle, with the witness points' kinematics"),
     "override": ("decider", "a robot's speed override (or HOLD) and why"),
     "command": ("gateway", "what the gateway sent the controller for a robot and its answer"),
     "resume": ("`cellguard resume`", "an operator's request to release a latched HOLD"),
     "obstacle_pose": ("sim (scripted motion), any sensor or PLC", "a dynamic obstacle's pose"),
-    "sim_truth": ("sim `--truth`", "ground-truth joints at every simulator tick"),
+    "sim_truth": ("sim `--truth`", "ground-truth joints at every simulator tick, 10 ticks a sample"),
     "viz_closest": ("recorder (trace), `cellguard foxglove` (live); never on Zenoh", "each robot's closest segment as a 3D scene entity"),
     "viz_bodies": ("recorder (trace), `cellguard foxglove` (live); never on Zenoh", "every body's mesh in its own frame"),
     "viz_transforms": ("recorder (trace), `cellguard foxglove` (live); never on Zenoh",
@@ -178,7 +175,7 @@ _SAMPLE = {"robot": "ROBOT", "shard": "SHARD", "obstacle": "OBSTACLE", "service"
 
 
 def pattern(kind: str) -> str:
-    """The layout of a kind's keys with its variable chunks named: "cellguard/<cell>/robot/<robot>/joints"."""
+    """The layout of a kind's keys with its variable chunks named: "cellguard/<cell>/robot/<robot>/closest"."""
     key = build(Key("CELL", kind, **_SAMPLE))
     names = {v: f"<{k}>" for k, v in _SAMPLE.items()} | {"CELL": "<cell>"}
     return "/".join(names.get(chunk, chunk) for chunk in key.split("/"))
@@ -195,8 +192,8 @@ def parse(key: str) -> Key:
         cell = check_id("cell", parts[1])
         rest = parts[2:]
         match rest:
-            case ["robot", robot, "joints"]:
-                return Key(cell, "joints", robot=check_id("robot", robot))
+            case ["joints"]:
+                return Key(cell, "joints")
             case ["robot", robot, "distance", shard]:
                 return Key(cell, "distance", robot=check_id("robot", robot), shard=check_id("shard", shard))
             case ["robot", robot, "closest"]:
@@ -232,7 +229,7 @@ def build(k: Key) -> str:
     """Inverse of parse."""
     match k.kind:
         case "joints":
-            return joints(k.cell, k.robot)
+            return joints(k.cell)
         case "distance":
             return distance(k.cell, k.robot, k.shard)
         case "closest":

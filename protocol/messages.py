@@ -23,7 +23,11 @@ from protocol.errors import ProtocolError
 #       and ``gap`` (a query whose time budget ran out reports a proven lower bound); then ``max_speed``
 #       and ``max_self_speed`` (the robot's fastest point and own-pair closing speed, for the decider's bound
 #       on late data; None in older traces: unknown).
-SCHEMA_VERSION = 3
+#   4 - one joints message per cycle for every robot: CellJoints on cellguard/<cell>/joints in place of a JointState
+#       per robot on cellguard/<cell>/robot/<robot>/joints (each subscriber took N samples a cycle); JointState stays,
+#       as the per-robot element of CellJoints. SimTruth carries the consecutive ticks since the last one
+#       (``ticks``), a sample every few ticks instead of one per tick.
+SCHEMA_VERSION = 4
 
 # The same name is used as the Zenoh encoding and the MCAP message encoding.
 ENCODING = "json"
@@ -57,9 +61,9 @@ class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=T
 
 
 class JointState(Message, frozen=True, kw_only=True):
-    """One robot's joints at one gateway cycle."""
+    """One robot's joints at one gateway cycle: an element of CellJoints, on no key of its own."""
 
-    robot: Annotated[str, _doc("the robot's id (the <robot> of the key)")]
+    robot: Annotated[str, _doc("the robot's id")]
     cycle: Cycle
     stamp_ns: Annotated[Ns, _doc("controller time of the sample, ns since the Unix epoch")]
     received_ns: Annotated[Ns, _doc("gateway clock when the reply arrived, ns since the Unix epoch")]
@@ -67,6 +71,29 @@ class JointState(Message, frozen=True, kw_only=True):
     velocities: Annotated[tuple[float, ...], _doc("rad/s (m/s), same order")]
     override: Annotated[Fraction, _doc("speed override the controller applies, 0..1")]
     state: Annotated[str, _doc("the controller's: RUN, HOLD, STOPPING, DONE, IDLE or FAULT")]
+
+
+class CellJoints(Message, frozen=True, kw_only=True):
+    """Every robot's joints at one gateway cycle, in one message: the gateway publishes one a cycle."""
+
+    cycle: Cycle
+    robots: Annotated[tuple[JointState, ...], _doc("every robot's JointState of this cycle, in the cell's robot order (at least "
+                                                    "one); each with this message's cycle, cell and schema_version, no robot twice")]
+
+    def __post_init__(self) -> None:
+        # Run by every decoder of the type (and on construction): a message of no robot, or an element that disagrees
+        # with the message, is refused as a whole, as a ProtocolError naming the element and the field.
+        if not self.robots:
+            raise ProtocolError("robots is empty: a cycle's joints name at least one robot")
+        seen = set()
+        for i, js in enumerate(self.robots):
+            for name, want in (("schema_version", self.schema_version), ("cell", self.cell), ("cycle", self.cycle)):
+                got = getattr(js, name)
+                if got != want:
+                    raise ProtocolError(f"robots[{i}] ({js.robot}): {name} {got!r}, the message's is {want!r}")
+            if js.robot in seen:
+                raise ProtocolError(f"robots[{i}]: robot {js.robot!r} named twice")
+            seen.add(js.robot)
 
 
 class ObstaclePose(Message, frozen=True, kw_only=True):
@@ -206,8 +233,8 @@ class Resume(Message, frozen=True, kw_only=True):
     source: Annotated[str, _doc('who asked, e.g. "cellguard-resume@host-1234"')]
 
 
-class SimTruth(Message, frozen=True, kw_only=True):
-    """Ground-truth joints of every robot at the simulator's own tick."""
+class TruthTick(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Ground truth of one simulator tick."""
 
     tick: Annotated[int, msgspec.Meta(ge=0, description="the simulator's tick number")]
     stamp_ns: Annotated[Ns, _doc("simulator time of the tick, ns since the Unix epoch")]
@@ -215,13 +242,32 @@ class SimTruth(Message, frozen=True, kw_only=True):
     obstacles: Annotated[dict[str, tuple[float, ...]], _doc("scripted obstacle -> x, y, z, qx, qy, qz, qw at the tick")] = {}
 
 
+class SimTruth(Message, frozen=True, kw_only=True):
+    """Ground-truth joints of every robot at consecutive simulator ticks, published every few ticks (a sample per
+    tick would cost every subscriber a sample per tick)."""
+
+    ticks: Annotated[tuple[TruthTick, ...], msgspec.Meta(min_length=1, description="consecutive ticks, oldest first")]
+
+    @property
+    def stamp_ns(self) -> int:
+        """The newest tick's time: when the sample was published, as every other message's ``stamp_ns``."""
+        return self.ticks[-1].stamp_ns
+
+    def __post_init__(self):
+        for a, b in zip(self.ticks, self.ticks[1:]):
+            if b.tick != a.tick + 1 or b.stamp_ns < a.stamp_ns:
+                raise ValueError(f"ticks must be consecutive and in time order: tick {b.tick} ({b.stamp_ns} ns) "
+                                 f"after tick {a.tick} ({a.stamp_ns} ns)")
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.__name__: cls for cls in (JointState, ObstaclePose, DistanceReport, Closest, Override, ControllerCommand, Resume, SimTruth)
+    cls.__name__: cls
+    for cls in (JointState, CellJoints, ObstaclePose, DistanceReport, Closest, Override, ControllerCommand, Resume, SimTruth)
 }
 
 # Key kind (protocol.keys.Key.kind) -> message type carried on it.
 TYPE_OF_KIND: dict[str, type[Message]] = {
-    "joints": JointState,
+    "joints": CellJoints,
     "obstacle_pose": ObstaclePose,
     "distance": DistanceReport,
     "closest": Closest,
@@ -328,7 +374,8 @@ def check_version(cls: type[Message], version: int | None) -> None:
 def _probe_version(payload: bytes) -> int | None:
     try:
         v = _version_probe.decode(payload).get("schema_version")
-    except (msgspec.DecodeError, msgspec.ValidationError, AttributeError):
+    except (msgspec.DecodeError, msgspec.ValidationError, AttributeError, RecursionError):
+        # RecursionError: deep nesting inside an object (the typed decoder had refused it at once, the probe reads it all)
         return None
     return v if isinstance(v, int) else None
 

@@ -29,6 +29,10 @@ VERBS = {
 }
 
 
+# verbs that run until a stop signal (services.common.zenoh_io.stop_flag): the services, and the launcher
+STOPPED_BY_SIGNAL = {"sim", "gateway", "worker", "aggregator", "decider", "record", "replay", "monitor", "foxglove", "ros2", "router",
+                     "run"}
+
 # verbs that do a share of every cycle's work: they may be pinned to CPUs (--cpus) and ask for fast CPU wake-ups (--cpu-latency-us)
 PINNABLE = {"worker", "aggregator", "decider", "gateway", "sim"}
 
@@ -77,8 +81,20 @@ def entry() -> None:
     can wait for good on a channel Zenoh has not dropped yet. Leaving with os._exit after flushing
     the output cannot hang there.
     """
+    import faulthandler
     import os
+    import signal
 
+    if len(sys.argv) > 1 and sys.argv[1] in STOPPED_BY_SIGNAL:  # before any thread starts (see block_stop_signals)
+        from services.common.zenoh_io import block_stop_signals
+
+        block_stop_signals()
+    # SIGUSR1 prints every thread's Python stack on stderr, from a C handler that needs no GIL: a process that does
+    # not stop (a Zenoh call blocked while holding the GIL) says where it is before it is killed.
+    try:
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
+    except (OSError, ValueError, AttributeError):  # a stderr with no file descriptor: no stacks on request, nothing else lost
+        pass
     try:
         rc = main()
     except SystemExit as exc:

@@ -33,14 +33,14 @@ def truth_ticks(trace: Path) -> list:
         for _, channel, message in make_reader(f).iter_messages():
             if not channel.topic.endswith("/sim/truth"):
                 continue
-            m = json.loads(message.data)
-            obstacles = {}
-            for oid, p in m.get("obstacles", {}).items():
-                T = np.eye(4)
-                T[:3, :3] = Rotation.from_quat(p[3:7]).as_matrix()
-                T[:3, 3] = p[:3]
-                obstacles[oid] = T
-            ticks.append((m["tick"], {rid: tuple(q) for rid, q in m["robots"].items()}, obstacles))
+            for m in json.loads(message.data)["ticks"]:
+                obstacles = {}
+                for oid, p in m.get("obstacles", {}).items():
+                    T = np.eye(4)
+                    T[:3, :3] = Rotation.from_quat(p[3:7]).as_matrix()
+                    T[:3, 3] = p[:3]
+                    obstacles[oid] = T
+                ticks.append((m["tick"], {rid: tuple(q) for rid, q in m["robots"].items()}, obstacles))
     ticks.sort(key=lambda t: t[0])
     return ticks
 
@@ -53,6 +53,20 @@ def overrides(trace: Path, robot: str) -> list[dict]:
             if channel.topic.endswith(f"/robot/{robot}/override"):
                 out.append(json.loads(message.data))
     return out
+
+
+def exact_cycles(trace: Path, robot: str) -> set[int]:
+    """The cycles of a robot whose Closest in the trace is exact (every shard's query finished inside its budget)."""
+    with open(trace, "rb") as f:
+        return {m["cycle"] for _, ch, msg in make_reader(f).iter_messages() if ch.topic.endswith(f"/robot/{robot}/closest")
+                for m in (json.loads(msg.data),) if m["exact"] and m["complete"]}
+
+
+def last_joints_ns(trace: Path) -> int:
+    """Log time of the trace's last joints: the controller's last cycle (what the decider says later, with no data
+    coming any more, is the shutdown's)."""
+    with open(trace, "rb") as f:
+        return max(m.log_time for _, ch, m in make_reader(f).iter_messages() if ch.topic.endswith("/joints"))
 
 
 def judge(cell_path, trace: Path, threshold: float, self_threshold: float = 0.0) -> dict:

@@ -75,6 +75,22 @@ def cellguard(*args, cwd=None, env=None, timeout=600.0) -> subprocess.CompletedP
                           timeout=timeout, env=_env(env))
 
 
+def keeping(cls, into: list, lock):
+    """A Zenoh callback that decodes each sample as ``cls`` and appends it to ``into`` under ``lock``; what does not decode
+    (bad input a test sends on purpose) is left out."""
+    from protocol.errors import ProtocolError
+    from protocol.messages import decode
+
+    def cb(s):
+        try:
+            m = decode(s.payload.to_bytes(), cls)
+        except ProtocolError:
+            return
+        with lock:
+            into.append(m)
+    return cb
+
+
 def wait_for(cond, what: str, timeout: float = WAIT, every: float = 0.05):
     """Polls ``cond()`` until it returns something true (returned) or ``timeout`` s pass (an AssertionError)."""
     end = time.monotonic() + timeout
@@ -113,8 +129,11 @@ class Proc:
             try:
                 self.p.wait(timeout)
             except subprocess.TimeoutExpired:
-                os.killpg(self.p.pid, signal.SIGKILL)
-                self.p.wait(5)
+                from services.launcher.main import stacks_then_kill
+
+                stacks_then_kill(self.p, " ".join(map(str, self.args[:2])), self.log_path)
+                self._log.flush()
+                print(self.output()[-4000:], file=sys.stderr)  # shown with the test's failure
         self._log.close()
         return self.p.returncode
 

@@ -22,7 +22,7 @@ import zenoh  # noqa: E402
 
 from protocol import keys  # noqa: E402
 from protocol.errors import ProtocolError  # noqa: E402
-from protocol.messages import Closest, ControllerCommand, JointState, Override, decode  # noqa: E402
+from protocol.messages import CellJoints, Closest, ControllerCommand, Override, decode  # noqa: E402
 from services.common.zenoh_io import make_config  # noqa: E402
 
 
@@ -50,10 +50,19 @@ def main() -> int:
             emit({"kind": cls.__name__, **{f: getattr(m, f) for f in fields}})
         return cb
 
+    def on_joints(s):
+        # one CellJoints a cycle: a "JointState" line per robot in it, as the readers of these lines take them
+        try:
+            m = decode(s.payload.to_bytes(), CellJoints)
+        except ProtocolError:
+            return
+        for js in m.robots:
+            emit({"kind": "JointState", "robot": js.robot, "cycle": js.cycle})
+
     z = zenoh.open(make_config(None, [args.endpoint], [], args.mode))
     c = args.cell
     subs = [
-        z.declare_subscriber(keys.all_joints(c), on(JointState, ("robot", "cycle"))),
+        z.declare_subscriber(keys.joints(c), on_joints),
         z.declare_subscriber(keys.all_closest(c), on(Closest, ("robot", "cycle", "complete", "missing", "distance", "link_speed"))),
         z.declare_subscriber(keys.all_overrides(c), on(Override, ("robot", "cycle", "value", "hold", "reason", "d_max", "policy"))),
         z.declare_subscriber(keys.all_commands(c), on(ControllerCommand, ("robot", "cycle", "override_cycle", "value", "hold", "reason",

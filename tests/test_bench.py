@@ -37,9 +37,17 @@ def test_the_json_has_the_documented_shape(quick):
     assert set(quick["loop"]) == {"100", "250", "500"}
     for x in quick["loop"].values():
         assert "error" not in x, x
-        for k in ("p50_ms", "p99_ms", "max_ms"):
-            assert isinstance(x[k], NUM) and x[k] > 0, (k, x)
+        if x["commands"]:
+            for k in ("p50_ms", "p99_ms", "max_ms"):
+                assert isinstance(x[k], NUM) and x[k] > 0, (k, x)
+        else:
+            # an overloaded machine (500 Hz of a short run on a slow one): no command went out on an override, because
+            # the decider held every robot for late data the whole run; no latency to show, and the holds say why
+            assert x["p50_ms"] is None and x["held_by_decider"] > 0 and x["held_by_decider"] >= x["cycles"] // 2, x
         assert isinstance(x["held_for_load"], int) and x["held_for_load"] >= 0 and x["cycles"] > 0
+        # where the CPU went, per process of the run (the recorder's included), from the run's own summary
+        assert {"run", "sim", "gateway", "decider", "recorder", "worker-ur5-0of1", "worker-ur10-0of1"} == set(x["cpu_percent"])
+        assert all(v > 0 for v in x["cpu_percent"].values()), x["cpu_percent"]
     assert quick["max_rate_hz"] is None or quick["max_rate_hz"] in (100.0, 250.0, 500.0)
     rec = quick["recorder"]
     assert rec["msgs_per_s"] > 0 and rec["published"] > 0

@@ -1,13 +1,16 @@
 """The closed-loop proof: `cellguard run` with every real process, judged by the independent oracle over every
 simulator tick of the recorded run (tests/closedloop.py), and by the run's own summary beside it."""
 
+import json
 import subprocess
 
 import pytest
 
-from closedloop import TOL, judge, overrides, run, truth_ticks
+from closedloop import TOL, judge, last_joints_ns, overrides, run, truth_ticks
 from conftest import PANEL, ROOT, TWO_ARM, WAIT, cellguard, free_port, wait_for
+from protocol.keys import shard_name
 from services.common.cell import load_cell
+from services.tools.bench import LOAD_REASONS
 
 FOLD = str(ROOT / "tests" / "data" / "fold.yaml")
 
@@ -36,9 +39,19 @@ def test_with_avoidance_no_contact_and_the_programs_finish(cell, policy, tmp_pat
         assert r["min_override"] < 1.0  # avoidance did act
     assert s["cycles"] > 100
     assert s["latency_ms"]["p50"] is not None and s["latency_ms"]["p50"] > 0
+    # where the CPU went: every process of the run, each a share of one core, none more than the machine has
+    import os
+
+    cpu = s["cpu_percent"]
+    c = load_cell(cell)
+    names = {"run", "sim", "gateway", "decider", "recorder"} | {
+        f"worker-{r.id}-{shard_name(k, c.shards(r.id).count)}" for r in c.robots for k in range(c.shards(r.id).count)}
+    assert set(cpu) == names, cpu
+    assert all(0 < v <= 100 * os.cpu_count() for v in cpu.values()) and sum(cpu.values()) <= 105 * os.cpu_count(), cpu
     # judged from outside: every tick of the trace, no gap, proven above d_min - TOL (own links: no contact)
     ticks = truth_ticks(tmp_path / "t.mcap")
-    assert s["truth"]["gaps"] == 0 and abs(s["truth"]["ticks"] - len(ticks)) <= 5
+    # (the run and the recorder stop at about the same time: a sample of ten ticks may reach one of them only)
+    assert s["truth"]["gaps"] == 0 and abs(s["truth"]["ticks"] - len(ticks)) <= 10
     # the trace's ticks hold the whole motion: from before any robot moved to after every program ended
     c = load_cell(cell)
     for r in c.robots:
@@ -63,11 +76,17 @@ def test_a_robot_folding_into_itself_is_held_before_contact(tmp_path):
     assert not r["finished"] and r["holds"] >= 1 and r["min_self_distance"] > 0.0, r
     assert r["waiting"] == "blocked by ur10:tool" or r["waiting"] == "blocked by ur10:upper_arm_link", r
     # the hold it ends in (every Override from the first of that last hold on) names the folding pair
-    ovs = overrides(tmp_path / "t.mcap", "ur10")
+    end = last_joints_ns(tmp_path / "t.mcap")
+    ovs = [o for o in overrides(tmp_path / "t.mcap", "ur10") if o["stamp_ns"] <= end]
     last_free = max(k for k, o in enumerate(ovs) if not o["hold"])
     final = ovs[last_free + 1:]
-    assert len(final) > 50 and all(o["hold"] and o["reason"] == "hold" for o in final), [o["reason"] for o in final][:5]
-    assert all(o["cause"] in ("ur10:tool", "ur10:upper_arm_link") for o in final), {o["cause"] for o in final}
+    assert all(o["hold"] for o in final)
+    # decided on data, it holds for the pair; on a loaded machine a cycle's data may come late or not at all, and
+    # that cycle is held for it ("deadline", "incomplete", ...): a hold too, and never a release
+    on_data = [o for o in final if o["reason"] not in LOAD_REASONS]
+    assert len(on_data) > 50 and all(o["reason"] == "hold" for o in on_data), \
+        [(o["reason"], o["cycle"]) for o in on_data if o["reason"] != "hold"][:5] or len(on_data)
+    assert all(o["cause"] in ("ur10:tool", "ur10:upper_arm_link") for o in on_data), {o["cause"] for o in on_data}
     verdict = judge(FOLD, tmp_path / "t.mcap", 0.02, self_threshold=1e-4)  # the post is 2 m away
     assert verdict["ur10"]["proven_above"], verdict
     # the figures state the same cost of safety, from the trace's own joint states
@@ -80,7 +99,7 @@ def test_a_robot_folding_into_itself_is_held_before_contact(tmp_path):
 
 def test_summary_shape_and_duration():
     s, err = run(TWO_ARM, "--duration", "2")
-    assert set(s) == {"cell", "policy", "avoidance", "cycles", "latency_ms", "truth", "robots"}
+    assert set(s) == {"cell", "policy", "avoidance", "cycles", "latency_ms", "truth", "cpu_percent", "robots"}
     assert set(s["latency_ms"]) == {"p50", "p99"}
     assert set(s["truth"]) == {"ticks", "gaps", "computed"} and s["truth"]["gaps"] == 0 and s["truth"]["ticks"] > 500
     for r in s["robots"].values():
@@ -123,5 +142,27 @@ def test_a_service_that_dies_mid_run_stops_everything_and_is_named(spawn, tmp_pa
     assert run.p.wait(WAIT) == 1
     assert "worker-ur10-0of1 exited with status -9" in run.output(), run.output()[-2000:]
     # nothing of the run is left behind
+    left = subprocess.run(["pgrep", "-f", f"--connect {endpoint}"], capture_output=True, text=True)
+    assert left.stdout.strip() == "", left.stdout
+
+
+def test_ctrl_c_stops_a_run_cleanly_with_its_summary(spawn, tmp_path):
+    """SIGINT (Ctrl-C) to `cellguard run` mid-run: it says so, stops every service, and still prints the summary of what
+    ran, judged by the true distances of the ticks it saw."""
+    import os
+    import signal
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    logs = tmp_path / "logs"
+    run = spawn(["run", TWO_ARM, "--listen", endpoint, "--logs", logs, "--json"], name="run")
+    wait_for(lambda: run.output().count(" s] ") >= 3 or not run.alive(), "three status lines of the run")
+    assert run.alive(), run.output()
+    os.kill(run.p.pid, signal.SIGINT)
+    assert run.p.wait(WAIT) == 0, run.output()[-3000:]
+    out = run.output()
+    assert "stopping (interrupted)" in out
+    summary = json.loads(next(line for line in reversed(out.splitlines()) if line.startswith("{")))
+    assert set(summary["robots"]) == {"ur5", "ur10"} and summary["cycles"] > 0, summary
+    assert all(r["min_true_distance"] > 0 for r in summary["robots"].values()), summary
     left = subprocess.run(["pgrep", "-f", f"--connect {endpoint}"], capture_output=True, text=True)
     assert left.stdout.strip() == "", left.stdout

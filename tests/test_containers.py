@@ -64,8 +64,8 @@ def truth_ticks(trace) -> list:
     with open(trace, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages():
             if channel.topic.endswith("/sim/truth"):
-                m = json.loads(message.data)
-                ticks.append((m["tick"], {rid: tuple(q) for rid, q in m["robots"].items()}, {}))
+                for m in json.loads(message.data)["ticks"]:
+                    ticks.append((m["tick"], {rid: tuple(q) for rid, q in m["robots"].items()}, {}))
     return sorted(ticks, key=lambda t: t[0])
 
 
@@ -73,7 +73,7 @@ def test_the_two_arm_cell_across_containers(image, tmp_path):
     import zenoh
 
     from protocol import keys
-    from protocol.messages import JointState, decode
+    from protocol.messages import CellJoints, decode
     from services.common.cell import load_cell
     from services.common.robot import RobotModel
     from services.common.zenoh_io import make_config
@@ -86,8 +86,8 @@ def test_the_two_arm_cell_across_containers(image, tmp_path):
         z = zenoh.open(make_config(None, [f"tcp/{NET}.2:7447"], [], "peer"))
         state: dict[str, str] = {}
         alive: set[str] = set()
-        subs = [z.declare_subscriber(keys.all_joints("two_arm"), lambda s: state.__setitem__(*(lambda m: (m.robot, m.state))(
-                    decode(s.payload.to_bytes(), JointState)))),
+        subs = [z.declare_subscriber(keys.joints("two_arm"), lambda s: state.update(
+                    (js.robot, js.state) for js in decode(s.payload.to_bytes(), CellJoints).robots)),
                 z.liveliness().declare_subscriber(keys.all_alive("two_arm"), lambda s: alive.add(str(s.key_expr).split("/")[3]), history=True)]
         end = time.monotonic() + WAIT
         while not (state and all(v == "DONE" for v in state.values()) and len(state) == 2):

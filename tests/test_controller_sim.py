@@ -228,7 +228,8 @@ def test_truth_and_obstacle_poses(panel):
     cell = panel
     sim = ControllerSim(cell, tcp_speed={"xarm7": const_speed(1.0)}, start_ns=1_000_000_000)
     run_for(sim, 0.02)
-    t = sim.truth()
+    t = sim.truth_tick()
+    assert sim.truth([t]).ticks == (t,)
     assert t.tick == 10 and t.stamp_ns == sim.time_ns and set(t.robots) == {"xarm7"}
     assert len(t.robots["xarm7"]) == 7
     clamp = cell.obstacle("clamp")
@@ -419,18 +420,18 @@ def test_sim_publishes_truth_every_tick_and_plays_dynamic_obstacles(spawn, route
     sim.wait_output("sim listening on")
     got_p, got_t = [], []
     end = time.monotonic() + 10
-    while time.monotonic() < end and (len(got_p) < 10 or len(got_t) < 10):
+    while time.monotonic() < end and (len(got_p) < 10 or len(got_t) < 30):
         while (s := poses.try_recv()) is not None:
             got_p.append(decode(s.payload.to_bytes(), ObstaclePose))
         while (s := truth.try_recv()) is not None:
-            got_t.append(decode(s.payload.to_bytes(), SimTruth))
+            got_t.extend(decode(s.payload.to_bytes(), SimTruth).ticks)
         time.sleep(0.01)
     t0 = time.monotonic()
     while time.monotonic() - t0 < 1.0:
         while (s := poses.try_recv()) is not None:
             got_p.append(decode(s.payload.to_bytes(), ObstaclePose))
         while (s := truth.try_recv()) is not None:
-            got_t.append(decode(s.payload.to_bytes(), SimTruth))
+            got_t.extend(decode(s.payload.to_bytes(), SimTruth).ticks)
         time.sleep(0.01)
     span_p = (got_p[-1].stamp_ns - got_p[0].stamp_ns) / 1e9
     assert all(p.obstacle == "clamp" for p in got_p)
@@ -445,7 +446,7 @@ def test_sim_publishes_truth_every_tick_and_plays_dynamic_obstacles(spawn, route
         if p.velocity == (0.0, 0.0, 0.0):
             assert tuple(p.position) in stops
     ticks = [t.tick for t in got_t]
-    assert ticks == list(range(ticks[0], ticks[0] + len(ticks))), "a truth sample every tick"
+    assert ticks == list(range(ticks[0], ticks[0] + len(ticks))), "the truth of every tick"
     rate_t = (len(got_t) - 1) / ((got_t[-1].stamp_ns - got_t[0].stamp_ns) / 1e9)
     assert rate_t == pytest.approx(500, rel=0.01)  # controller time: exactly the tick rate
     assert set(got_t[0].robots) == {"xarm7"} and len(got_t[0].robots["xarm7"]) == 7

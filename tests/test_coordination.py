@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from closedloop import TOL, judge, overrides, run
+from closedloop import TOL, exact_cycles, judge, last_joints_ns, overrides, run
 from conftest import CELLS, TWO_ARM
 from services.common.cell import load_cell
 from services.decider.coordination import Coordinator
@@ -79,12 +79,19 @@ def test_a_path_blocked_by_a_static_obstacle_holds_at_d_min_and_says_so(tmp_path
     r = s["robots"]["ur10"]
     assert not r["finished"] and r["waiting"] == "blocked by obstacle:post", r
     assert r["min_true_distance"] >= c.policy.d_min - TOL
-    held = overrides(tmp_path / "t.mcap", "ur10")
-    first = next(k for k, o in enumerate(held) if o["hold"] and o["cause"] == "obstacle:post")
+    end = last_joints_ns(tmp_path / "t.mcap")  # the shutdown's overrides, with no data coming any more, are not judged here
+    held = [o for o in overrides(tmp_path / "t.mcap", "ur10") if o["stamp_ns"] <= end]
+    exact = exact_cycles(tmp_path / "t.mcap", "ur10")
+    # The hold at d_min on an exact distance. Before it, on a loaded machine, a hold may come and go on the late-data
+    # motion bound, or on a query's proven lower bound (its budget ran out) that an exact answer then shows clear of
+    # d_min by the hysteresis: both are below the true distance, so they hold early, never late.
+    first = next(k for k, o in enumerate(held)
+                 if o["hold"] and o["reason"] == "hold" and o["cause"] == "obstacle:post" and o["cycle"] in exact)
     after = held[first:]
     # held for good from there: no release, no creeping closer
-    assert all(o["hold"] for o in after), [o["reason"] for o in after if not o["hold"]][:5]
-    d = np.array([o["distance"] for o in after if o["cause"] == "obstacle:post"])
+    assert all(o["hold"] for o in after), [(o["reason"], o["cycle"]) for o in after if not o["hold"]][:5] + \
+        [(o["reason"], o["cycle"], o["distance"], o["hold"], o["cycle"] in exact) for o in held[max(first - 8, 0):first + 12]]
+    d = np.array([o["distance"] for o in after if o["cause"] == "obstacle:post" and o["cycle"] in exact])
     assert d.min() >= c.policy.d_min - TOL and d.max() - d.min() < 0.005
     verdict = judge(cell, tmp_path / "t.mcap", c.policy.d_min - TOL, self_threshold=0.0)
     assert all(v["proven_above"] for v in verdict.values()), verdict
@@ -101,3 +108,52 @@ def test_the_rule_never_has_two_robots_wait_for_each_other():
             if co.yield_to("ur5") and co.yield_to("ur10"):
                 both.append((i, j))
     assert not both
+
+
+def _first_holding_segment(q_path: np.ndarray, moving, q, last: int, tol: float, loop: bool) -> int:
+    """The progress rule stated plainly, one segment at a time from the one that led to ``last``: the first segment whose
+    nearest point to q is within tol (counted from its end past its middle when it moves), never back; else a looping
+    program back at its start, else unchanged."""
+    n = len(q_path)
+    if n == 1:
+        return 0
+    for k in range(max(last - 1, 0), n - 1):
+        a, b = q_path[k], q_path[k + 1]
+        d = b - a
+        t = float(np.dot(q - a, d) / np.dot(d, d)) if np.dot(d, d) > 0 else 0.0
+        t = min(max(t, 0.0), 1.0)
+        if np.linalg.norm(a + t * d - q) <= tol:
+            j = k + 1 if moving[k] and t > 0.5 else k
+            return max(min(j, n - 1), last)
+    if loop and np.linalg.norm(q_path[0] - q) <= tol:
+        return 0
+    return last
+
+
+@pytest.mark.parametrize("cell_file", ["two_arm.yaml", "panel.yaml"])
+def test_progress_along_the_path_follows_the_rule_step_by_step(cell_file):
+    """The decider's progress tracking (a scalar look at the segments at the last progress, then a vectorised scan of the
+    rest) against the rule computed segment by segment: along each program, with noise, jumps ahead and poses off it."""
+    from services.decider.coordination import MATCH_TOL
+
+    cell = load_cell(str(CELLS / cell_file))
+    co = Coordinator(cell)
+    rng = np.random.default_rng(5)
+    checked = 0
+    for rid, p in co.paths.items():
+        last = 0
+        for step in range(600):
+            pick = rng.random()
+            if pick < 0.7:  # along the path near the progress, within and beyond the tolerance
+                i = min(last + int(rng.integers(0, 3)), len(p.q) - 1)
+                q = p.q[i] + rng.normal(0.0, MATCH_TOL / 2, p.q.shape[1])
+            elif pick < 0.85:  # far ahead on the path
+                q = p.q[int(rng.integers(0, len(p.q)))] + rng.normal(0.0, MATCH_TOL / 4, p.q.shape[1])
+            else:  # nowhere on it
+                q = p.q[0] + rng.uniform(-1.0, 1.0, p.q.shape[1])
+            want = _first_holding_segment(p.q, p.moving, q, last, MATCH_TOL, p.loop)
+            got = co.observe(rid, q.tolist())
+            assert got == want, (rid, step, last, got, want)
+            last = got
+            checked += 1
+    assert checked == 600 * len(co.paths)

@@ -26,6 +26,16 @@ def closest(d, speed=0.0, cycle=0, robot="ur5", complete=True, **kw):
                              **kw)
 
 
+def cell_joints(cycle, *robots):
+    """The cycle's CellJoints of ``robots``, stamped now."""
+    from protocol.messages import CellJoints, JointState
+
+    now = time.time_ns()
+    return CellJoints(cell=CELL, cycle=cycle, robots=tuple(
+        JointState(cell=CELL, robot=r, cycle=cycle, stamp_ns=now, received_ns=now, positions=(0.0,) * 6, velocities=(0.0,) * 6,
+                   override=1.0, state="RUN") for r in robots))
+
+
 class Overrides:
     """Every Override of the cell the test session receives, decoded, in arrival order."""
 
@@ -193,19 +203,16 @@ def test_policy_and_law_flags_are_what_runs(spawn, router, overrides, pumps):
 
 def test_policy_off_answers_every_cycles_joints_with_full_speed(spawn, router, overrides, zsession):
     """`cellguard run --no-avoidance`'s decider: every JointState answered with 100 % on its cycle, nothing held."""
-    from protocol.messages import JointState
-
     dec = spawn(["decider", TWO_ARM, "--connect", router, "--policy", "off", "--deadline", "0.05"], name="decider")
     ready = dec.wait_output("decider ready", timeout=WAIT)
     assert "decider ready: cell two_arm, policy off (no avoidance), robots ur5, ur10" in ready
-    pub = zsession.declare_publisher(keys.joints(CELL, "ur10"))
+    pub = zsession.declare_publisher(keys.joints(CELL))
     closest_pub = zsession.declare_publisher(keys.closest(CELL, "ur10"))
     cycle = 0
     end = time.monotonic() + WAIT
     while not overrides.of("ur10") and time.monotonic() < end:
         cycle += 1
-        pub.put(encode(JointState(cell=CELL, robot="ur10", cycle=cycle, stamp_ns=time.time_ns(), received_ns=time.time_ns(),
-                                  positions=(0.0,) * 6, velocities=(0.0,) * 6, override=1.0, state="RUN")))
+        pub.put(encode(cell_joints(cycle, "ur10")))  # ur10's alone: ur5's are never answered
         closest_pub.put(encode(closest(0.0, robot="ur10", cycle=cycle)))  # contact: not listened to with policy off
         time.sleep(0.02)
     time.sleep(0.3)  # a deadline's worth several times over: no HOLD may follow
@@ -216,6 +223,47 @@ def test_policy_off_answers_every_cycles_joints_with_full_speed(spawn, router, o
     pub.undeclare()
     closest_pub.undeclare()
     assert dec.stop() == 0
+
+
+def test_policy_off_refuses_a_malformed_cell_joints_and_answers_the_next(spawn, router, overrides, zsession):
+    """A malformed CellJoints is refused whole (counted, said once per kind), a robot the cell lacks alone; the decider
+    goes on answering every robot of the next cycle."""
+    import json
+    import re
+
+    dec = spawn(["decider", TWO_ARM, "--connect", router, "--policy", "off"], name="decider")
+    dec.wait_output("decider ready", timeout=WAIT)
+    jk = keys.joints(CELL)
+    pub = zsession.declare_publisher(jk)
+    cycle = 0
+    end = time.monotonic() + WAIT
+    while not overrides.of("ur5") and time.monotonic() < end:  # the routes up: the first may go out before them
+        cycle += 1
+        pub.put(encode(cell_joints(cycle, "ur5", "ur10")))
+        time.sleep(0.05)
+    assert overrides.of("ur5")
+    good = json.loads(encode(cell_joints(cycle + 1, "ur5", "ur10")))
+    bad = [b"{not json", json.dumps(good | {"robots": [good["robots"][1], good["robots"][1]]}).encode(),  # ur10 named twice
+           json.dumps(good | {"robots": [good["robots"][0] | {"cycle": cycle + 5}, good["robots"][1]]}).encode(),
+           json.dumps(good | {"robots": [good["robots"][0], good["robots"][1] | {"schema_version": 3}]}).encode(),
+           json.dumps(good | {"cell": "elsewhere", "robots": [e | {"cell": "elsewhere"} for e in good["robots"]]}).encode()]
+    for payload in bad:
+        pub.put(payload)
+    spoilt = (cycle + 1, cycle + 5)
+    cycle += 2
+    ghost = msgspec.structs.replace(cell_joints(cycle, "ur5").robots[0], robot="ghost")
+    msg = cell_joints(cycle, "ur5", "ur10")
+    pub.put(encode(msgspec.structs.replace(msg, robots=(*msg.robots, ghost))))
+    for robot in ("ur5", "ur10"):
+        overrides.wait(lambda o: o.cycle == cycle, robot=robot, what=f"{robot}'s answer after the bad ones")
+    assert not [o for o in overrides.of("ur5") + overrides.of("ur10") if o.cycle in spoilt], "a malformed CellJoints was answered"
+    assert dec.alive()
+    pub.undeclare()
+    assert dec.stop() == 0
+    out = dec.output()
+    m = re.search(r"decider: rejected (\d+) inputs \(([^)]*)\)", out)
+    assert m and dict((k, int(n)) for k, n in (p.rsplit(" ", 1) for p in m.group(2).split(", "))) == {"malformed": 4, "robot": 1, "cell": 1}, out
+    assert len([ln for ln in out.splitlines() if f"rejected a sample on {jk} (malformed): CellJoints: " in ln]) == 1, out
 
 
 def test_garbage_is_reported_and_ends_in_a_deadline_hold(spawn, router, overrides, pumps, zsession):

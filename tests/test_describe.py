@@ -13,7 +13,7 @@ import time
 
 from conftest import ROOT, TWO_ARM, free_port
 from protocol import describe, keys
-from protocol.messages import MESSAGE_TYPES, JointState, decode, json_schema
+from protocol.messages import MESSAGE_TYPES, CellJoints, JointState, decode, json_schema
 
 README = (ROOT / "README.md").read_text()
 ENV = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
@@ -81,7 +81,7 @@ def test_the_plain_zenoh_line_prints_a_live_cells_joints(spawn, router):
             key, _, payload = row.rstrip("\n").partition(" ")
             k = keys.parse(key)
             if k.kind == "joints":
-                seen[k.robot] = decode(payload, JointState)
+                seen |= {js.robot: js for js in decode(payload, CellJoints).robots}
     finally:
         os.killpg(p.pid, signal.SIGTERM)
         try:

@@ -6,6 +6,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 import yaml
@@ -14,7 +15,7 @@ import zenoh
 from conftest import PANEL, TWO_ARM, WAIT, free_port, wait_for
 from factories import override
 from protocol import keys
-from protocol.messages import Closest, DistanceReport, JointState, ObstaclePose, decode, encode
+from protocol.messages import CellJoints, Closest, DistanceReport, JointState, ObstaclePose, decode, encode
 from services.common.cell import load_cell
 from services.common.engine import Scene
 
@@ -31,16 +32,16 @@ class Watch:
         self.pubs = {r.id: zs.declare_publisher(keys.override(cell.name, r.id)) for r in cell.robots}
         self.passthrough = passthrough
         self.subs = [
-            zs.declare_subscriber(keys.all_joints(cell.name), self._joints),
+            zs.declare_subscriber(keys.joints(cell.name), self._joints),
             zs.declare_subscriber(keys.all_distances(cell.name), self._report),
             zs.declare_subscriber(keys.all_closest(cell.name), self._closest),
         ]
 
     def _joints(self, s):
-        m = decode(s.payload.to_bytes(), JointState)
-        self.joints[m.cycle][m.robot] = m
-        if self.passthrough:
-            self.pubs[m.robot].put(encode(override(m.robot, m.cycle, cell=m.cell, stamp_ns=time.time_ns(), distance=1.0)))
+        for m in decode(s.payload.to_bytes(), CellJoints).robots:
+            self.joints[m.cycle][m.robot] = m
+            if self.passthrough:
+                self.pubs[m.robot].put(encode(override(m.robot, m.cycle, cell=m.cell, stamp_ns=time.time_ns(), distance=1.0)))
 
     def _report(self, s):
         m = decode(s.payload.to_bytes(), DistanceReport)
@@ -243,10 +244,9 @@ def test_worker_fetches_the_cell_from_the_network(spawn, tmp_path, two_arm):
         # a new cycle each time, until the worker's answer arrives (the first may go out before the routes are up)
         nonlocal cycle
         cycle += 1
-        for robot, q in (("ur10", cell.robot("ur10").program.waypoints[0].q), ("ur5", cell.robot("ur5").program.waypoints[0].q)):
-            z.put(keys.joints("two_arm", robot), encode(JointState(cell="two_arm", robot=robot, cycle=cycle, stamp_ns=cycle,
-                                                                   received_ns=cycle, positions=tuple(q), velocities=(0.0,) * 6,
-                                                                   override=1.0, state="RUN")))
+        z.put(keys.joints("two_arm"), encode(CellJoints(cell="two_arm", cycle=cycle, robots=tuple(
+            JointState(cell="two_arm", robot=r.id, cycle=cycle, stamp_ns=cycle, received_ns=cycle, positions=tuple(r.program.waypoints[0].q),
+                       velocities=(0.0,) * 6, override=1.0, state="RUN") for r in cell.robots))))
         return got
 
     try:
@@ -258,6 +258,91 @@ def test_worker_fetches_the_cell_from_the_network(spawn, tmp_path, two_arm):
     finally:
         sub.undeclare()
         z.close()
+
+
+def test_a_worker_takes_each_robot_of_one_cell_joints_and_refuses_a_malformed_one(spawn, router, zsession, two_arm):
+    """One CellJoints a cycle: the worker's report is the step's fed that cycle's JointStates one by one (as they came
+    before, a sample each); a malformed CellJoints is refused as a whole, counted, and the worker goes on; a robot the
+    cell does not have is refused on its own, the others of its message taken."""
+    import json
+    import re
+
+    from services.worker.core import Worker
+
+    cell = two_arm
+    worker = spawn(["worker", TWO_ARM, "--robot", "ur5", "--connect", router], name="worker-ur5", ready=True)
+    got: dict[int, DistanceReport] = {}
+    sub = zsession.declare_subscriber(keys.distance("two_arm", "ur5", "0of1"),
+                                      lambda s: (lambda m: got.__setitem__(m.cycle, m))(decode(s.payload.to_bytes(), DistanceReport)))
+    rng = np.random.default_rng(3)
+    jk = keys.joints("two_arm")
+
+    def states(cycle, robots=cell.robots):
+        # each robot near its first waypoint, moving: a different pose every cycle
+        return tuple(JointState(cell="two_arm", robot=r.id, cycle=cycle, stamp_ns=cycle, received_ns=cycle,
+                                positions=tuple(float(q) for q in np.array(r.program.waypoints[0].q) + rng.uniform(-0.05, 0.05, 6)),
+                                velocities=tuple(float(v) for v in rng.uniform(-0.2, 0.2, 6)), override=1.0, state="RUN")
+                     for r in robots)
+
+    sent: dict[int, tuple[JointState, ...]] = {}
+    cycle = 0
+
+    def send(robots=cell.robots):
+        nonlocal cycle
+        cycle += 1
+        sent[cycle] = states(cycle, robots)
+        zsession.put(jk, encode(CellJoints(cell="two_arm", cycle=cycle, robots=sent[cycle])))
+        return cycle
+
+    try:
+        wait_for(lambda: send() and got, "the worker's first report", every=0.2)  # the first may go out before the routes are up
+        good = json.loads(encode(CellJoints(cell="two_arm", cycle=cycle + 1, robots=states(cycle + 1))))
+        bad = [b"{not json", b"[]",
+               json.dumps(good | {"robots": [good["robots"][0], good["robots"][0]]}),  # ur5 named twice
+               json.dumps(good | {"robots": [good["robots"][0], good["robots"][1] | {"cycle": cycle + 2}]}),
+               json.dumps(good | {"robots": [good["robots"][0] | {"cell": "elsewhere"}, good["robots"][1]]}),
+               json.dumps(good | {"robots": [good["robots"][0] | {"schema_version": 3}, good["robots"][1]]}),
+               json.dumps(good).replace('"positions": [', '"positions": [1e999, ', 1)]
+        for payload in bad:
+            zsession.put(jk, payload if isinstance(payload, bytes) else payload.encode())
+        # a robot the cell does not have beside the cell's own: refused alone, the others taken
+        ghost = msgspec.structs.replace(states(cycle + 1, cell.robots[:1])[0], robot="ghost")
+        cycle += 1
+        with_ghost = cycle
+        sent[cycle] = states(cycle)
+        zsession.put(jk, encode(CellJoints(cell="two_arm", cycle=cycle, robots=(*sent[cycle], ghost))))
+        wait_for(lambda: with_ghost in got, "the report of the cycle with a ghost")  # (a worker computes only the newest cycle)
+        for _ in range(3):
+            c = send()
+            wait_for(lambda: c in got, f"the report of cycle {c}")
+        assert worker.alive()
+    finally:
+        sub.undeclare()
+    # each report the step's, fed the same cycle's JointStates one at a time
+    compared = 0
+    for c, rep in sorted(got.items()):
+        assert rep.inputs == {"ur5": c, "ur10": c} and not rep.unknown, rep
+        ref = Worker(cell, "ur5")
+        for js in sent[c]:
+            assert ref.on_joints(js) is None
+        want = ref.compute()
+        if rep.exact:
+            assert abs(rep.distance - want.distance) <= 1e-9 and (rep.link, rep.other) == (want.link, want.other), (c, rep, want)
+            assert rep.point_velocity == pytest.approx(want.point_velocity, abs=1e-9)
+            compared += 1
+        else:  # its time budget ran out (a loaded machine): a proven lower bound
+            assert rep.distance <= want.distance + 1e-9
+    assert compared >= 1 and with_ghost in got  # the cycle with the ghost beside the cell's robots was reported
+    assert worker.stop() == 0
+    out = worker.output()
+    summary = re.search(r"worker ur5/0of1: rejected (\d+) inputs \(([^)]*)\)", out)
+    assert summary, out
+    kinds = dict((k, int(n)) for k, n in (part.rsplit(" ", 1) for part in summary.group(2).split(", ")))
+    assert kinds == {"malformed": len(bad), "robot": 1}, (kinds, out)
+    # said once (the rest of the kind held back by the rate limit), naming the problem
+    said = [ln for ln in out.splitlines() if ln.startswith(f"worker ur5/0of1 rejected a sample on {jk} (malformed): CellJoints: ")]
+    assert len(said) == 1, out
+    assert "worker ur5/0of1 rejected a sample on cellguard/two_arm/joints (robot): joints for unknown cell/robot two_arm/ghost" in out
 
 
 def test_worker_without_a_cell_server_says_why(spawn, router):

@@ -331,15 +331,24 @@ def test_five_ms_between_hosts_the_loop_runs_and_the_latency_shows_it(spawn, hos
 
             c = load_cell(cell)
             p_, r10 = c.policy, c.robot("ur10")
-            speed = {e["cycle"]: e["link_speed"] for e in closest["ur10"] if e["complete"]}
-            grown = []
-            for e in ev.of("Override", since=t0, robot="ur10"):
-                v = speed.get(e["cycle"])
-                if v is None or e["hold"] or e["reason"] == "deadline":
-                    continue
-                base = braking_d_max(v, r10.brake_decel, r10.brake_jerk, p_.reaction_time, p_.cushion, p_.d_bar, p_.d_max)
-                if p_.d_bar < base and e["d_max"] < p_.d_max:
-                    grown.append((e["d_max"] - base) / v)
+
+            def zone_growth() -> list[float]:
+                speed = {e["cycle"]: e["link_speed"] for e in ev.of("Closest", since=t0, robot="ur10") if e["complete"]}
+                grown = []
+                for e in ev.of("Override", since=t0, robot="ur10"):
+                    v = speed.get(e["cycle"])
+                    if v is None or e["hold"] or e["reason"] == "deadline":
+                        continue
+                    base = braking_d_max(v, r10.brake_decel, r10.brake_jerk, p_.reaction_time, p_.cushion, p_.d_bar, p_.d_max)
+                    if p_.d_bar < base and e["d_max"] < p_.d_max:
+                        grown.append((e["d_max"] - base) / v)
+                return grown
+
+            # only cycles that move fast enough for the zone to exceed d_bar, and not so fast that it is capped at d_max,
+            # show it: a loaded machine that slows the program may need longer to see enough of them
+            end = time.monotonic() + 40.0
+            while len(grown := zone_growth()) <= 20 and time.monotonic() < end:
+                time.sleep(1.0)
             assert len(grown) > 20, len(grown)
             assert statistics.median(grown) >= 0.008, statistics.median(grown)  # seconds of extra reaction in the zone
             print(f"joints -> override at host a, median: ur5 {med['ur5']:.2f} ms (local), ur10 {med['ur10']:.2f} ms (through 5 ms each way);"

@@ -13,12 +13,12 @@ import pytest
 
 from conftest import TWO_ARM, free_port
 from protocol import keys
-from protocol.messages import JointState, decode, encode
+from protocol.messages import CellJoints, JointState, decode, encode
 from services.common.bodies import body_poses
 from services.common.cell import quat_matrix
 from services.common.foxglove_view import GREEN, LOG_LEVELS, RED, override_rgb, zone_rgb
 from services.foxglove.core import Bridge
-from test_recorder import CELL, MS, T0, closest, joint, obstacle, override
+from test_recorder import CELL, MS, T0, cell_joints, closest, joint, obstacle, override
 
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]  # the protocol's name, and the one foxglove-sdk 0.30 answers to
 
@@ -42,23 +42,26 @@ def _rgb(scene: bytes) -> tuple[float, float, float]:
 def test_topics_are_the_keys_and_the_viz_topics_with_their_schemas(cell, bridge_models):
     b = Bridge(cell, bridge_models)
     t = b.topics
+    assert t[keys.joints(CELL)].schema_name == "CellJoints"
+    assert json.loads(t[keys.joints(CELL)].schema)["properties"]["robots"]["items"]["$ref"] == "#/$defs/JointState"
     for r in ("ur5", "ur10"):
-        assert t[keys.joints(CELL, r)].schema_name == "JointState" and t[keys.override(CELL, r)].schema_name == "Override"
+        assert t[keys.override(CELL, r)].schema_name == "Override"
         assert t[keys.closest(CELL, r)].schema_name == "Closest"
         assert json.loads(t[keys.override(CELL, r)].schema)["properties"]["d_max"]["type"] == "number"
     assert t[keys.viz_bodies(CELL)].schema_name == "foxglove.SceneUpdate" == t[keys.viz_closest(CELL)].schema_name
     assert t[keys.viz_transforms(CELL)].schema_name == "foxglove.FrameTransforms"
     assert t[keys.viz_log(CELL)].schema_name == "foxglove.Log"
-    assert set(b.subscriptions()) == {keys.all_joints(CELL), keys.all_closest(CELL), keys.all_overrides(CELL), keys.all_obstacle_poses(CELL)}
+    assert set(b.subscriptions()) == {keys.joints(CELL), keys.all_closest(CELL), keys.all_overrides(CELL), keys.all_obstacle_poses(CELL)}
 
 
 def test_stamps_come_from_the_messages_and_frames_from_the_whole_cycle(cell, bridge_models):
     b = Bridge(cell, bridge_models)
     t = T0 + 7 * MS
-    out = b.on_sample(keys.joints(CELL, "ur5"), encode(joint("ur5", 3, t)))
-    assert [(o.topic, o.log_ns) for o in out] == [(keys.joints(CELL, "ur5"), t)]  # the cycle is not whole yet
-    out = b.on_sample(keys.joints(CELL, "ur10"), encode(joint("ur10", 3, t + 5)))
-    assert [(o.topic, o.log_ns) for o in out] == [(keys.joints(CELL, "ur10"), t + 5), (keys.viz_transforms(CELL), t + 5)]
+    jk = keys.joints(CELL)
+    out = b.on_sample(jk, encode(cell_joints(3, t, robots=("ur5",))))
+    assert [(o.topic, o.log_ns) for o in out] == [(jk, t)]  # the cycle is not whole yet
+    out = b.on_sample(jk, encode(cell_joints(3, t + 5, robots=("ur10",))))
+    assert [(o.topic, o.log_ns) for o in out] == [(jk, t + 5), (keys.viz_transforms(CELL), t + 5)]
     tfs = {f["child_frame_id"]: f for f in json.loads(out[1].data)["transforms"]}
     assert tfs["ur5/tool"]["timestamp"] == {"sec": t // 10**9, "nsec": t % 10**9} and tfs["ur5/tool"]["parent_frame_id"] == "cell"
     want = body_poses(cell, bridge_models, {"ur5": joint("ur5", 3, t).positions, "ur10": joint("ur10", 3, t).positions})
@@ -69,6 +72,10 @@ def test_stamps_come_from_the_messages_and_frames_from_the_whole_cycle(cell, bri
     scene = b.scene(now_ns=123)
     assert scene.topic == keys.viz_bodies(CELL) and scene.log_ns == t + 5
     assert {e["frame_id"] for e in json.loads(scene.data)["entities"]} == set(tfs)
+    # as the gateway puts it: the whole cycle in one message, its frames with it
+    out = b.on_sample(jk, encode(cell_joints(4, t + 4 * MS)))
+    assert [(o.topic, o.log_ns) for o in out] == [(jk, t + 4 * MS), (keys.viz_transforms(CELL), t + 4 * MS)]
+    assert out[0].data == encode(cell_joints(4, t + 4 * MS))  # forwarded as it came
 
 
 def test_the_segment_takes_its_overrides_colour_and_holds_are_logged(cell, bridge_models):
@@ -97,16 +104,21 @@ def test_the_segment_takes_its_overrides_colour_and_holds_are_logged(cell, bridg
 
 def test_controller_state_changes_are_logged_and_bad_samples_refused(cell, bridge_models):
     b = Bridge(cell, bridge_models)
-    b.on_sample(keys.joints(CELL, "ur5"), encode(joint("ur5", 1, T0)))
+    jk = keys.joints(CELL)
+    b.on_sample(jk, encode(cell_joints(1, T0)))
     held = msgspec.structs.replace(joint("ur5", 2, T0 + 4 * MS), state="HOLD")
-    out = b.on_sample(keys.joints(CELL, "ur5"), encode(held))
-    assert json.loads(out[-1].data)["message"] == "ur5: controller RUN -> HOLD (cycle 2)"
-    assert b.on_sample(keys.joints(CELL, "ur5"), b"{not json") == []
-    assert b.on_sample(keys.joints(CELL, "ur10"), encode(joint("ur5", 3, T0))) == []  # ur5's joints on ur10's key
-    assert b.on_sample(keys.joints(CELL, "ur7"), encode(joint("ur7", 3, T0))) == []  # no such robot
+    out = b.on_sample(jk, encode(cell_joints(2, 0, held, joint("ur10", 2, T0 + 4 * MS))))
+    assert [json.loads(o.data)["message"] for o in out if o.topic == keys.viz_log(CELL)] == ["ur5: controller RUN -> HOLD (cycle 2)"]
+    assert b.on_sample(jk, b"{not json") == []
+    other = CellJoints(cell="other", cycle=3, robots=(msgspec.structs.replace(joint("ur5", 3, T0), cell="other"),))
+    assert b.on_sample(jk, encode(other)) == []  # another cell's joints on this cell's key
+    assert b.on_sample(jk, encode(cell_joints(3, T0, robots=("ur5", "ur7")))) == []  # no such robot: not shown at all
+    twice = json.loads(encode(cell_joints(3, T0, robots=("ur5",))))
+    twice["robots"] *= 2
+    assert b.on_sample(jk, json.dumps(twice).encode()) == []  # a robot named twice does not decode
     assert b.on_sample(keys.distance(CELL, "ur5", "0of1"), b"{}") == []  # not shown
     assert b.on_sample(keys.obstacle_pose(CELL, "clamp"), encode(obstacle(T0))) == []  # two_arm has no dynamic clamp
-    assert b.rejected == 5
+    assert b.rejected == 6
 
 
 # --- the live server -----------------------------------------------------------------------------
@@ -156,7 +168,7 @@ def test_the_bridge_serves_a_running_cell_to_a_foxglove_client(spawn, router, zs
     from test_distributed import start_pipeline
 
     joints: dict[tuple[str, int], JointState] = {}  # (robot, stamp_ns) -> JointState, everything the gateway published
-    sub = zsession.declare_subscriber(keys.all_joints(CELL), zenoh.handlers.FifoChannel(100_000))
+    sub = zsession.declare_subscriber(keys.joints(CELL), zenoh.handlers.FifoChannel(100_000))
     port = free_port()
     bridge = spawn(["foxglove", TWO_ARM, "--port", port, "--connect", router], name="foxglove")
     bridge.wait_ready(120)
@@ -169,7 +181,7 @@ def test_the_bridge_serves_a_running_cell_to_a_foxglove_client(spawn, router, zs
         fox = FoxgloveClient(ws)
         assert ws.subprotocol in SUBPROTOCOLS
         scene_topics = (keys.viz_bodies(CELL), keys.viz_transforms(CELL), keys.viz_closest(CELL))
-        plots = (keys.closest(CELL, "ur10"), keys.override(CELL, "ur10"), keys.joints(CELL, "ur10"))
+        plots = (keys.closest(CELL, "ur10"), keys.override(CELL, "ur10"), keys.joints(CELL))
         fox.pump(lambda: fox.info and all(t in fox.channels for t in scene_topics + plots + (keys.viz_log(CELL),)), 60, "advertise")
         assert fox.channels[keys.viz_transforms(CELL)]["schemaName"] == "foxglove.FrameTransforms"
         assert fox.channels[keys.viz_bodies(CELL)]["schemaName"] == "foxglove.SceneUpdate"
@@ -178,8 +190,8 @@ def test_the_bridge_serves_a_running_cell_to_a_foxglove_client(spawn, router, zs
         fox.pump(lambda: len(fox.got[keys.viz_transforms(CELL)]) >= 50 and fox.got[keys.viz_bodies(CELL)]
                  and fox.got[keys.viz_closest(CELL)] and all(fox.got[t] for t in plots), 90, "scene, transforms, segment and plots")
     while (s := sub.try_recv()) is not None:
-        js = decode(s.payload.to_bytes(), JointState)
-        joints[(js.robot, js.stamp_ns)] = js
+        for js in decode(s.payload.to_bytes(), CellJoints).robots:
+            joints[(js.robot, js.stamp_ns)] = js
     sub.undeclare()
 
     # the bodies: one entity per body, in its own frame, sent when the client subscribed
@@ -207,10 +219,11 @@ def test_the_bridge_serves_a_running_cell_to_a_foxglove_client(spawn, router, zs
         checked += 1
     assert checked >= 40, checked
 
-    # the plots: the cell's own messages, stamped with their stamp_ns
+    # the plots: the cell's own messages, stamped with their stamp_ns (the joints: their robots')
     for topic in plots:
         for stamp, data in fox.got[topic]:
-            assert json.loads(data)["stamp_ns"] == stamp
+            d = json.loads(data)
+            assert (d["robots"][0]["stamp_ns"] if topic == keys.joints(CELL) else d["stamp_ns"]) == stamp
     seg = json.loads(fox.got[keys.viz_closest(CELL)][-1][1])["entities"][0]
     assert seg["frame_id"] == "cell" and seg["id"] in ("closest/ur5", "closest/ur10")
     assert bridge.alive()

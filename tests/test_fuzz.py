@@ -12,12 +12,12 @@ import threading
 import time
 
 import msgspec
-import pytest
 
 from conftest import ROOT, TWO_ARM, WAIT, free_port, wait_for
 from protocol import keys
 from protocol.errors import ProtocolError
-from protocol.messages import Closest, ControllerCommand, DistanceReport, JointState, ObstaclePose, Override, SimTruth, decode, encode
+from protocol.messages import (CellJoints, Closest, ControllerCommand, DistanceReport, JointState, ObstaclePose, Override, SimTruth, decode,
+                               encode)
 from services.common.cell import load_cell
 
 
@@ -128,8 +128,9 @@ def test_a_storm_of_bad_inputs_is_refused_counted_and_moves_nothing(spawn, route
     # the held robot: every command HOLD, and the simulator never saw it move
     cmds = [c for c in w.commands if c.robot == held]
     assert cmds and all(c.hold for c in cmds), [c for c in cmds if not c.hold][:3]
-    q0 = w.truth[0].robots[held]
-    assert max(max(abs(a - b) for a, b in zip(t.robots[held], q0)) for t in w.truth) == 0.0
+    ticks = [t for m in w.truth for t in m.ticks]
+    q0 = ticks[0].robots[held]
+    assert max(max(abs(a - b) for a, b in zip(t.robots[held], q0)) for t in ticks) == 0.0
     # the free robot: each command carried an override the decider published for that cycle, never one of the storm's
     decided = {(o.cycle, o.value) for o in w.overrides if o.robot == free and o.policy != "fuzz"}
     for c in w.commands:
@@ -218,10 +219,11 @@ def test_pure_steps_take_absurd_numbers_without_a_crash_and_never_emit_one():
 def test_generated_inputs_are_bad_by_the_contract():
     """Every input the storm sends fails to decode, or is for another cell or robot, or a cycle (stamp) long past or far ahead."""
     cell = load_cell(TWO_ARM)
-    gen = fz.Inputs(cell, seed=3, newest=lambda robot: 5000)
-    types = {"override": Override, "joints": JointState, "obstacle_pose": ObstaclePose, "distance": DistanceReport, "closest": Closest}
+    # seed 7 is the storm's: its 4000 inputs had an empty JSON text as a CellJoints' one element ("robots":[]), which decoded
+    gens = [fz.Inputs(cell, seed=seed, newest=lambda robot: 5000) for seed in (3, 7)]
+    types = {"override": Override, "joints": CellJoints, "obstacle_pose": ObstaclePose, "distance": DistanceReport, "closest": Closest}
     seen = set()
-    for _ in range(3000):
+    for gen, _ in ((gen, i) for gen in gens for i in range(4000)):
         service, mutation, key, payload = gen.next()
         seen.add(mutation)
         k = keys.parse(key)
@@ -234,6 +236,8 @@ def test_generated_inputs_are_bad_by_the_contract():
         assert mutation in ("cell", "robot", "old", "future", "range"), (mutation, payload[:200])
         if mutation == "cell":
             assert m.cell != cell.name
+        elif mutation == "robot" and k.kind == "joints":
+            assert [js.robot for js in m.robots] == [fz.GHOST]  # (another robot named twice never decodes)
         elif mutation == "robot":
             assert getattr(m, "robot", None) != k.robot or k.robot == fz.GHOST or getattr(m, "shard", "") == "7of9" or k.kind == "obstacle_pose"
         elif mutation == "range":

@@ -37,7 +37,8 @@ class Harness:
         self.gw = Gateway(cell, period_ns=PERIOD, **kw)
         self.now = 10**12
         self.sent: list[A.Request] = []
-        self.published = []
+        self.published = []  # every JointState published, cycle by cycle
+        self.cells = []  # the CellJoints they came in, one a cycle
         self.commands = []
         self.ctrl_time = 5 * 10**11
         self.positions = {"ur5": Q5, "ur10": tuple(-x for x in Q5)}
@@ -62,7 +63,9 @@ class Harness:
         for req in self.sent:
             res = self.gw.on_line(self.reply_line(req), self.now)
             assert res.fault is None, res.fault
-            self.published += res.joints
+            if res.joints is not None:
+                self.cells.append(res.joints)
+                self.published += res.joints.robots
             self.commands += res.commands
             out.append(res)
         self.sent = []
@@ -96,6 +99,8 @@ def test_one_joint_state_per_robot_per_cycle_with_consecutive_cycles(cell):
     h.connect()
     for _ in range(5):
         h.cycle()
+    # one CellJoints a cycle, every robot's JointState in it in the cell's order, with its cycle
+    assert [(m.cell, m.cycle, [js.robot for js in m.robots]) for m in h.cells] == [("two_arm", c, ["ur5", "ur10"]) for c in range(5)]
     cycles = [js.cycle for js in h.published]
     assert cycles == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
     assert [js.robot for js in h.published[:2]] == ["ur5", "ur10"]
@@ -134,7 +139,7 @@ def test_one_poll_at_a_time_and_protocol_faults(cell):
     req = h.gw.poll(h.now)
     short = A.JointReply(req.seq, 1, (A.RobotJoints("ur5", "RUN", 100.0, Q5),))
     res = h.gw.on_line(A.encode_reply(short), h.now)
-    assert res.fault is None and not res.joints and "no robot ur10" in res.note
+    assert res.fault is None and res.joints is None and "no robot ur10" in res.note
 
 
 def test_reply_timeout(cell):
@@ -204,7 +209,7 @@ def test_bad_overrides_are_rejected_and_counted_never_applied(cell):
             total += 1
     assert h.gw.offer(key("ghost"), encode(override("ghost", c)), h.now).kind == "robot"
     assert h.gw.offer(key("ur5", cell="other"), encode(override("ur5", c, cell="other")), h.now).kind == "cell"
-    assert h.gw.offer("cellguard/two_arm/robot/ur5/joints", encode(override("ur5", c)), h.now).kind == "key"
+    assert h.gw.offer("cellguard/two_arm/joints", encode(override("ur5", c)), h.now).kind == "key"  # a key, not an override key
     assert h.gw.offer("not/a/key", b"{}", h.now).kind == "key"
     total += 4
     assert h.gw.robots["ur5"].latest is good

@@ -10,7 +10,7 @@ from protocol import keys
 from protocol.messages import encode
 from services.cli import main as cli
 from services.monitor.core import MonitorState, render
-from test_recorder import CELL, MS, T0, closest, command, distance, joint, override, run_messages, write_trace
+from test_recorder import CELL, MS, T0, cell_joints, closest, command, distance, override, run_messages, write_trace
 
 
 def test_state_folds_messages_and_renders_every_robot():
@@ -18,13 +18,14 @@ def test_state_folds_messages_and_renders_every_robot():
     now = T0
     for c in range(10):
         now = T0 + c * 4 * MS
-        st.on_sample(keys.joints(CELL, "ur5"), encode(joint("ur5", c, now)), now)
+        st.on_sample(keys.joints(CELL), encode(cell_joints(c, now, robots=("ur5",))), now)
     st.on_sample(keys.distance(CELL, "ur5", "0"), encode(distance("ur5", "0", 9, now)), now + MS)
     st.on_sample(keys.closest(CELL, "ur5"), encode(closest("ur5", 9, now, d=0.1234)), now + MS)
     st.on_sample(keys.override(CELL, "ur5"), encode(override("ur5", 9, now, value=0.42)), now + 3 * MS)
     st.on_sample(keys.command(CELL, "ur5"), encode(command("ur5", 9, now)), now + 4 * MS)
     assert st.on_sample(keys.override(CELL, "ur10"), b'{"oops": 1}', now) is not None
-    st.on_sample("cellguard/other_cell/robot/ur5/joints", encode(joint("ur5", 99, now)), now)  # not ours
+    st.on_sample("cellguard/other_cell/joints", encode(cell_joints(99, now)), now)  # not ours
+    assert st.on_sample(keys.joints(CELL), b'{"cycle": 99}', now) is not None  # refused, counted, nothing taken from it
     st.on_alive(keys.alive(CELL, "gateway", "h-1"), True, now)
     st.on_alive(keys.alive(CELL, "worker", "h-1"), True, now)
     st.on_alive(keys.alive(CELL, "worker", "h-2"), True, now)
@@ -35,7 +36,7 @@ def test_state_folds_messages_and_renders_every_robot():
     assert ur5.cycle == 9 and ur5.state == "RUN" and ur5.distance == 0.1234 and ur5.value == 0.42
     assert ur5.loop_ns == 3 * MS  # joints of cycle 9 arrived -> override of cycle 9 arrived
     assert ur5.command_latency_ns == 2 * MS and ur5.shards == 1 and ur5.rate_hz == 10
-    assert ur10.cycle is None and v.bad == 1
+    assert ur10.cycle is None and v.bad == 2
     assert v.alive == {"gateway": 1, "worker": 1}
 
     lines = render(v)
@@ -43,10 +44,13 @@ def test_state_folds_messages_and_renders_every_robot():
     row5 = next(line for line in lines if line.startswith("ur5 "))
     assert "0.123m" in row5 and "42% warning" in row5 and "3.0ms" in row5 and "0.45" in row5 and "wrist_3_link -> ur10:tool" in row5
     assert next(line for line in lines if line.startswith("ur10 ")).split()[2] == "no"  # "no data"
-    assert "alive: gateway, worker" in text and "1 bad" in text
+    assert "alive: gateway, worker" in text and "2 bad" in text
 
     later = render(st.view(now + 2_000_000_000))
     assert "2.0s old" in next(line for line in later if line.startswith("ur5 "))
+    # one message a cycle carries every robot's joints: each row takes its own
+    st.on_sample(keys.joints(CELL), encode(cell_joints(10, now + 4 * MS)), now + 4 * MS)
+    assert [(r.robot, r.cycle, r.state) for r in st.view(now + 5 * MS).robots] == [("ur5", 10, "RUN"), ("ur10", 10, "RUN")]
 
 
 def test_monitor_needs_a_cell(capsys):
@@ -61,9 +65,9 @@ def test_monitor_once_against_a_live_sim_and_gateway(spawn, router, zsession):
     spawn(["sim", TWO_ARM, "--port", port, "--truth", "--connect", router], name="sim", ready=True)
     spawn(["gateway", TWO_ARM, "--controller", f"127.0.0.1:{port}", "--connect", router], name="gw", ready=True)
     # the test plays aggregator + decider for ur5: a Closest and an Override for every 5th cycle it sees
-    joints = zsession.declare_subscriber(keys.joints(CELL, "ur5"), zenoh.handlers.FifoChannel(10_000))
+    joints = zsession.declare_subscriber(keys.joints(CELL), zenoh.handlers.FifoChannel(10_000))
     mon = spawn(["monitor", TWO_ARM, "--once", "--window", "2", "--connect", router], name="monitor")
-    from protocol.messages import JointState, decode
+    from protocol.messages import CellJoints, decode
 
     end = time.monotonic() + 40
     while mon.alive() and time.monotonic() < end:
@@ -71,7 +75,8 @@ def test_monitor_once_against_a_live_sim_and_gateway(spawn, router, zsession):
         if s is None:
             time.sleep(0.001)
             continue
-        js = decode(s.payload.to_bytes(), JointState)
+        js = decode(s.payload.to_bytes(), CellJoints).robots[0]
+        assert js.robot == "ur5"
         if js.cycle % 5 == 0:
             now = time.time_ns()
             zsession.put(keys.closest(CELL, "ur5"), encode(closest("ur5", js.cycle, now, d=0.2468)), encoding="json")

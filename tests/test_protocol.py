@@ -14,6 +14,7 @@ from protocol.messages import (
     MESSAGE_TYPES,
     SCHEMA_VERSION,
     TYPE_OF_KIND,
+    CellJoints,
     Closest,
     ControllerCommand,
     DistanceReport,
@@ -22,6 +23,7 @@ from protocol.messages import (
     ObstaclePose,
     Override,
     SimTruth,
+    TruthTick,
     check_version,
     decode,
     encode,
@@ -35,7 +37,7 @@ ids = st.from_regex(r"\A[A-Za-z0-9_.-]{1,20}\Z")
 @given(cell=ids, robot=ids, shard=ids, obstacle=ids, service=ids, inst=ids)
 def test_every_key_round_trips(cell, robot, shard, obstacle, service, inst):
     built = [
-        keys.joints(cell, robot),
+        keys.joints(cell),
         keys.distance(cell, robot, shard),
         keys.closest(cell, robot),
         keys.override(cell, robot),
@@ -60,7 +62,8 @@ def test_every_key_round_trips(cell, robot, shard, obstacle, service, inst):
 
 
 def test_key_layout_matches_design():
-    assert keys.joints("two_arm", "ur5") == "cellguard/two_arm/robot/ur5/joints"
+    assert keys.joints("two_arm") == "cellguard/two_arm/joints"
+    assert keys.parse("cellguard/two_arm/joints") == keys.Key("two_arm", "joints")
     assert keys.distance("c", "r", "0of2") == "cellguard/c/robot/r/distance/0of2"
     assert keys.closest("c", "r") == "cellguard/c/robot/r/closest"
     assert keys.override("c", "r") == "cellguard/c/robot/r/override"
@@ -73,8 +76,9 @@ def test_key_layout_matches_design():
 
 @pytest.mark.parametrize(
     "bad",
-    ["", "cellguard", "cellguard/c", "other/c/robot/r/joints", "cellguard/c/robot/r", "cellguard/c/robot/r/joints/x",
-     "cellguard/c/robot/*/joints", "cellguard/c/robot/r/distance", "cellguard/c/nope", "cellguard/c d/cell"],
+    ["", "cellguard", "cellguard/c", "other/c/joints", "cellguard/c/robot/r", "cellguard/c/joints/x",
+     "cellguard/c/robot/r/joints",  # the per-robot joints key of schema version 3: gone, one key carries every robot
+     "cellguard/*/joints", "cellguard/c/robot/r/distance", "cellguard/c/nope", "cellguard/c d/cell"],
 )
 def test_unmatched_keys_are_errors_naming_the_key(bad):
     with pytest.raises(ProtocolError) as ei:
@@ -98,12 +102,19 @@ def test_shard_names_are_built_and_parsed_by_keys():
 def test_builders_reject_bad_ids():
     for bad in ["", "a/b", "a*", "x" * 65, "a b", "**"]:
         with pytest.raises(ProtocolError, match="invalid robot id"):
-            keys.joints("c", bad)
+            keys.closest("c", bad)
+
+
+def joint_state(robot="r", cycle=3, cell="c", **fields) -> JointState:
+    f = dict(cell=cell, robot=robot, cycle=cycle, stamp_ns=10, received_ns=11, positions=(0.1, -2.0), velocities=(0.0, 1.5),
+             override=0.5, state="RUN")
+    return JointState(**(f | fields))
 
 
 def samples():
     return [
-        JointState(cell="c", robot="r", cycle=3, stamp_ns=10, received_ns=11, positions=(0.1, -2.0), velocities=(0.0, 1.5), override=0.5, state="RUN"),
+        joint_state(),
+        CellJoints(cell="c", cycle=3, robots=(joint_state("r"), joint_state("s", positions=(0.2, 0.3, 0.4), velocities=(0.0,) * 3))),
         ObstaclePose(cell="c", obstacle="o", stamp_ns=5, position=(1.0, 2.0, 3.0), orientation=(0.0, 0.0, 0.0, 1.0), velocity=(0.1, 0.0, 0.0)),
         ObstaclePose(cell="c", obstacle="o", stamp_ns=5, position=(1.0, 2.0, 3.0)),
         DistanceReport(cell="c", robot="r", shard="0of1", cycle=3, stamp_ns=10, distance=0.25, link="l", other="obstacle:o",
@@ -116,7 +127,8 @@ def samples():
                  distance=0.25, d_min=0.02, d_max=0.45, approaching=True, reason="warning"),
         ControllerCommand(cell="c", robot="r", cycle=4, stamp_ns=12, override_cycle=3, value=0.75, hold=False, reason="override",
                           acked=True, rtt_ns=100000, latency_ns=200000),
-        SimTruth(cell="c", tick=9, stamp_ns=10, robots={"r": (0.1, 0.2)}),
+        SimTruth(cell="c", ticks=(TruthTick(tick=9, stamp_ns=10, robots={"r": (0.1, 0.2)}),
+                                  TruthTick(tick=10, stamp_ns=12, robots={"r": (0.1, 0.3)}, obstacles={"o": (0, 0, 0, 0, 0, 0, 1.0)}))),
     ]
 
 
@@ -155,6 +167,14 @@ def test_codec_rejections(msg):
         decode(older, cls)
 
 
+def test_deep_nesting_inside_a_message_is_a_protocol_error():
+    # the typed decoder refuses the first wrong type at once; the version probe of its error path must not recurse
+    for cls, head in ((Override, b'{"schema_version":4,"cell":'), (CellJoints, b'{"schema_version":4,"cell":"c","cycle":1,"robots":')):
+        for tail in (b"", b"]" * 20000 + b"}"):
+            with pytest.raises(ProtocolError, match=cls.__name__):
+                decode(head + b"[" * 20000 + tail, cls)
+
+
 def test_the_version_check_is_one_function():
     check_version(Override, SCHEMA_VERSION)
     check_version(Override, None)  # not known: the field checks speak
@@ -163,7 +183,7 @@ def test_the_version_check_is_one_function():
 
 
 def test_out_of_range_values_rejected():
-    o = json.loads(encode(samples()[5]))
+    o = json.loads(encode(samples()[6]))
     for bad in ({"value": 1.5}, {"value": -0.1}, {"distance": -1.0}, {"cycle": -1}):
         with pytest.raises(ProtocolError):
             decode(json.dumps({**o, **bad}), Override)
@@ -195,3 +215,91 @@ def test_json_schema_per_type_and_kind_map():
         json.dumps(sch)
     for kind, cls in TYPE_OF_KIND.items():
         assert kind in keys.KINDS and cls in MESSAGE_TYPES.values()
+
+
+def test_sim_truth_holds_consecutive_ticks_in_time_order():
+    def tick(n, t):
+        return TruthTick(tick=n, stamp_ns=t, robots={"r": (0.0,)})
+
+    ok = SimTruth(cell="c", ticks=(tick(4, 10), tick(5, 12), tick(6, 12)))
+    assert [t.tick for t in decode(encode(ok), SimTruth).ticks] == [4, 5, 6]
+    for ticks in ((tick(4, 10), tick(6, 12)), (tick(4, 10), tick(5, 9)), (tick(5, 10), tick(4, 12))):
+        with pytest.raises(ProtocolError, match="ticks must be consecutive and in time order"):
+            decode(_raw_truth(ticks), SimTruth)
+    with pytest.raises(ProtocolError, match="ticks"):
+        decode(b'{"schema_version":4,"cell":"c","ticks":[]}', SimTruth)
+
+
+def _raw_truth(ticks) -> bytes:
+    """A SimTruth payload as a foreign publisher could write it, unchecked."""
+    return json.dumps({"schema_version": SCHEMA_VERSION, "cell": "c",
+                       "ticks": [{"tick": t.tick, "stamp_ns": t.stamp_ns, "robots": t.robots} for t in ticks]}).encode()
+
+
+# ----------------------------------------------------------------------------- CellJoints: every robot's joints of a cycle
+
+
+def cell_joints_payload(**outer) -> dict:
+    """A valid two-robot CellJoints as JSON data, to break one part of."""
+    good = json.loads(encode(CellJoints(cell="c", cycle=3, robots=(joint_state("r"), joint_state("s")))))
+    return good | outer
+
+
+def test_cell_joints_round_trip_keeps_every_robot_in_order():
+    m = CellJoints(cell="c", cycle=7, robots=(joint_state("b", 7), joint_state("a", 7), joint_state("c", 7)))
+    back = decode(encode(m), CellJoints)
+    assert back == m and [js.robot for js in back.robots] == ["b", "a", "c"]
+    assert all(type(js) is JointState for js in back.robots)
+    assert TYPE_OF_KIND["joints"] is CellJoints
+    # a cycle of no robot is no gateway's (a cell has one at least): refused, and not built
+    for empty in ("[]", "[ ]"):
+        with pytest.raises(ProtocolError, match="CellJoints: robots is empty"):
+            decode(json.dumps(cell_joints_payload()).replace(json.dumps(cell_joints_payload()["robots"]), empty), CellJoints)
+    with pytest.raises(ProtocolError, match="robots is empty"):
+        CellJoints(cell="c", cycle=0, robots=())
+
+
+@pytest.mark.parametrize("field, value, said", [
+    ("cell", "other", "robots[1] (s): cell 'other', the message's is 'c'"),
+    ("cycle", 4, "robots[1] (s): cycle 4, the message's is 3"),
+    ("schema_version", SCHEMA_VERSION - 1, f"robots[1] (s): schema_version {SCHEMA_VERSION - 1}, the message's is {SCHEMA_VERSION}"),
+    ("robot", "r", "robots[1]: robot 'r' named twice"),
+])
+def test_cell_joints_with_an_element_that_disagrees_is_refused_naming_it(field, value, said):
+    d = cell_joints_payload()
+    d["robots"][1][field] = value
+    with pytest.raises(ProtocolError) as ei:
+        decode(json.dumps(d), CellJoints)
+    assert str(ei.value) == f"CellJoints: {said}"
+    # nor can one be built: the gateway cannot publish one
+    with pytest.raises(ProtocolError, match=said.replace("[", r"\[").replace("]", r"\]").replace("(", r"\(").replace(")", r"\)")):
+        CellJoints(cell="c", cycle=3, robots=(joint_state("r"), msgspec.structs.replace(joint_state("s"), **{field: value})))
+
+
+def test_cell_joints_refuses_a_non_finite_number_in_an_element_naming_where():
+    d = cell_joints_payload()
+    payload = json.dumps(d).replace('"positions": [0.1, -2.0]', '"positions": [0.1, 1e999]', 1)
+    assert payload.count("1e999") == 1
+    with pytest.raises(ProtocolError, match=r"CellJoints: .*robots\[0\]\.positions\[1\]"):
+        decode(payload, CellJoints)
+    with pytest.raises(ProtocolError):
+        decode(json.dumps(d).replace('"positions": [0.1, -2.0]', '"positions": [0.1, NaN]', 1), CellJoints)
+    with pytest.raises(ProtocolError, match=r"CellJoints\.robots\[1\]\.velocities\[0\] is nan"):
+        encode(CellJoints(cell="c", cycle=3, robots=(joint_state("r"), joint_state("s", velocities=(math.nan, 0.0)))))
+
+
+def test_cell_joints_refuses_a_malformed_element():
+    for bad in ({"override": 1.5}, {"state": 3}, {"bogus": 1}, {"cycle": -1}):
+        d = cell_joints_payload()
+        d["robots"][0] |= bad
+        with pytest.raises(ProtocolError, match="CellJoints: .*robots\\[0\\]"):
+            decode(json.dumps(d), CellJoints)
+    d = cell_joints_payload()
+    del d["robots"][0]["positions"]
+    with pytest.raises(ProtocolError, match="CellJoints: .*positions"):
+        decode(json.dumps(d), CellJoints)
+    with pytest.raises(ProtocolError, match="CellJoints"):
+        decode(json.dumps(cell_joints_payload(robots={"r": {}})), CellJoints)
+    # a single JointState on the joints key, as a version-3 gateway put it, is not a CellJoints
+    with pytest.raises(ProtocolError, match="CellJoints"):
+        decode(encode(joint_state()), CellJoints)

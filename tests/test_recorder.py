@@ -18,6 +18,7 @@ import factories
 from conftest import TWO_ARM
 from protocol import keys
 from protocol.messages import (
+    CellJoints,
     Closest,
     ControllerCommand,
     DistanceReport,
@@ -26,6 +27,7 @@ from protocol.messages import (
     ObstaclePose,
     Override,
     SimTruth,
+    TruthTick,
     decode,
     encode,
 )
@@ -47,6 +49,11 @@ MS = 1_000_000
 def joint(robot: str, cycle: int, t: int) -> JointState:
     return JointState(cell=CELL, robot=robot, cycle=cycle, stamp_ns=t, received_ns=t + 100_000,
                       positions=(0.001 * cycle,) * 6, velocities=(0.25,) * 6, override=1.0, state="RUN")
+
+
+def cell_joints(cycle: int, t: int, *states: JointState, robots=("ur5", "ur10")) -> CellJoints:
+    """The gateway's message of a cycle: ``joint`` of each of ``robots`` (both of two_arm by default), or ``states`` as given."""
+    return CellJoints(cell=CELL, cycle=cycle, robots=states or tuple(joint(r, cycle, t) for r in robots))
 
 
 def closest(robot: str, cycle: int, t: int, d: float = 0.321) -> Closest:
@@ -71,7 +78,7 @@ def command(robot: str, cycle: int, t: int) -> ControllerCommand:
 
 
 def truth(tick: int, t: int) -> SimTruth:
-    return SimTruth(cell=CELL, tick=tick, stamp_ns=t, robots={"ur5": (0.0,) * 6, "ur10": (0.0,) * 6})
+    return SimTruth(cell=CELL, ticks=(TruthTick(tick=tick, stamp_ns=t, robots={"ur5": (0.0,) * 6, "ur10": (0.0,) * 6}),))
 
 
 def obstacle(t: int) -> ObstaclePose:
@@ -79,14 +86,13 @@ def obstacle(t: int) -> ObstaclePose:
 
 
 def run_messages(seconds: float = 0.6, t0: int = T0):
-    """(key, payload, log_ns) of a plausible run: joints at 250 Hz per robot and what follows each cycle, truth at 500 Hz."""
+    """(key, payload, log_ns) of a plausible run: both robots' joints at 250 Hz and what follows each cycle, truth at 500 Hz."""
     out = []
     n = int(seconds * 250)
     for c in range(n):
         t = t0 + c * 4 * MS
         out.append((keys.sim_truth(CELL), encode(truth(2 * c, t)), t))
-        for r in ("ur5", "ur10"):
-            out.append((keys.joints(CELL, r), encode(joint(r, c, t)), t + 100_000))
+        out.append((keys.joints(CELL), encode(cell_joints(c, t)), t + 100_000))
         for r in ("ur5", "ur10"):
             out.append((keys.distance(CELL, r, "0"), encode(distance(r, "0", c, t)), t + 1 * MS))
             out.append((keys.closest(CELL, r), encode(closest(r, c, t)), t + 1 * MS + 200_000))
@@ -124,10 +130,10 @@ def cell(two_arm):
 
 def test_trace_round_trips_through_the_standard_reader(tmp_path, cell):
     msgs = run_messages(0.2)
-    bad_json = (keys.joints(CELL, "ur5"), b"{not json", T0 + 10**9)
+    bad_json = (keys.joints(CELL), b"{not json", T0 + 10**9)
     bad_schema = (keys.override(CELL, "ur5"), json.dumps({"cell": CELL, "value": 7}).encode(), T0 + 10**9 + 1)
     foreign = ("cellguard/two_arm/lab/notes", b"hello", T0 + 10**9 + 2)
-    good_after_bad = (keys.joints(CELL, "ur5"), encode(joint("ur5", 10**6, T0)), T0 + 10**9 + 3)
+    good_after_bad = (keys.joints(CELL), encode(cell_joints(10**6, T0)), T0 + 10**9 + 3)
     path = tmp_path / "t.mcap"
     tw = write_trace(path, msgs, extra=(bad_json, bad_schema, foreign, good_after_bad), cell=cell)
     assert tw.raw == {"undecodable": 2, "unknown": 1}
@@ -149,11 +155,13 @@ def test_trace_round_trips_through_the_standard_reader(tmp_path, cell):
     # typed channels: one per key, schema named after the message type, JSON schema with an object root
     for ch, m, schema in got[: len(msgs)]:
         assert ch.message_encoding == "json" and schema.encoding == "jsonschema"
-        assert m.publish_time == json.loads(m.data)["stamp_ns"]
+        d = json.loads(m.data)
+        stamp = d["robots"][0]["stamp_ns"] if ch.metadata["kind"] == "joints" else (d["ticks"][-1] if "ticks" in d else d)["stamp_ns"]
+        assert m.publish_time == stamp  # CellJoints: the robots' controller time; SimTruth: its newest tick
         body = json.loads(schema.data)
         assert body["type"] == "object" and body["title"] == schema.name
     names = {s.name for s in summary.schemas.values()}
-    assert {"JointState", "SimTruth", "DistanceReport", "Closest", "Override", "ControllerCommand", "ObstaclePose"} <= names
+    assert {"CellJoints", "SimTruth", "DistanceReport", "Closest", "Override", "ControllerCommand", "ObstaclePose"} <= names
     typed = [c for c in summary.channels.values() if c.schema_id]
     assert len({c.topic for c in typed}) == len(typed)
     # raw samples: recorded byte for byte on a schemaless channel of the same topic, publish time = receive time
@@ -210,6 +218,34 @@ def test_schemas_validate_what_is_recorded_and_the_3d_view(tmp_path, cell):
     assert "10 mm" in last["texts"][0]["text"]
 
 
+def test_the_3d_view_at_its_own_rate_records_every_message(tmp_path, cell):
+    """With a view period of 20 ms over 250 Hz cycles: every message recorded, each robot's closest scene and the
+    bodies' frames once per 20 ms of their stamps (every fifth cycle), none missing, and a timeline that starts over
+    (a stamp before the last drawn) is drawn at once."""
+    path = tmp_path / "r.mcap"
+    period = 20 * MS
+    msgs = run_messages(0.6)
+    with open(path, "wb") as f:
+        tw = TraceWriter(f, viz=(0.02, 0.45), bodies=cell, viz_period_ns=period)
+        for k, p, t in msgs:
+            tw.write(k, p, t)
+        again = T0 - 10**9  # an earlier timeline (a replay from the start): drawn at once
+        tw.write(keys.joints(CELL), encode(cell_joints(10_000, again)), again)
+        tw.write(keys.closest(CELL, "ur5"), encode(closest("ur5", 10_000, again)), again)
+        tw.finish(T0 + 10**9)
+    rows = list(read_messages(path))
+    assert sum(1 for _, ch, _ in rows if ch.metadata.get("kind") not in ("viz",)) == len(msgs) + 2
+    n = int(0.6 * 250)
+    for robot in ("ur5", "ur10"):
+        stamps = [json.loads(m.data)["entities"][0]["timestamp"] for _, ch, m in rows
+                  if ch.topic == "cellguard/two_arm/viz/closest" and json.loads(m.data)["entities"][0]["id"] == f"closest/{robot}"]
+        ns = [s["sec"] * 10**9 + s["nsec"] for s in stamps]
+        want = [T0 + c * 4 * MS for c in range(0, n, 5)] + ([again] if robot == "ur5" else [])
+        assert ns == want, (robot, ns[:8])
+    frames = [json.loads(m.data)["transforms"][0]["timestamp"] for _, ch, m in rows if ch.topic == viz_transforms_topic(CELL)]
+    assert len(frames) == len(range(0, n, 5)) + 1
+
+
 # --- the cell's bodies for Foxglove: meshes once, frames every joint cycle -----------------------
 
 
@@ -231,8 +267,8 @@ def _read_bodies(path, cell):
                 assert schema.name == "foxglove.FrameTransforms" and ch.metadata["kind"] == "viz" and ch.message_encoding == "json"
                 frames.append((m, json.loads(m.data)))
             elif ch.metadata.get("kind") == "joints" and ch.schema_id:
-                js = decode(m.data, JointState)
-                joints[(js.robot, js.cycle)] = js
+                for js in decode(m.data, CellJoints).robots:
+                    joints[(js.robot, js.cycle)] = js
     return scenes, frames, joints
 
 
@@ -257,6 +293,29 @@ def _check_frames(cell, models, frames, joints, tol=1e-9):
     return cycles
 
 
+def test_a_cell_joints_whose_robots_disagree_with_it_is_recorded_raw_and_never_drawn(tmp_path, cell):
+    good = json.loads(encode(cell_joints(3, T0 + 12 * MS)))
+    spoilt = {"cycle": dict(good, robots=[good["robots"][0], dict(good["robots"][1], cycle=4)]),
+              "cell": dict(good, robots=[dict(good["robots"][0], cell="elsewhere"), good["robots"][1]]),
+              "schema_version": dict(good, robots=[good["robots"][0], dict(good["robots"][1], schema_version=3)]),
+              "twice": dict(good, robots=[good["robots"][0], good["robots"][0]])}
+    jk = keys.joints(CELL)
+    path = tmp_path / "s.mcap"
+    with open(path, "wb") as f:
+        tw = TraceWriter(f, bodies=cell)
+        problems = [tw.write(jk, json.dumps(d).encode(), T0 + i) for i, d in enumerate(spoilt.values())]
+        assert tw.write(jk, encode(cell_joints(5, T0 + 20 * MS)), T0 + 10) is None
+        tw.finish(T0 + 20)
+    assert [p is not None and p.startswith(f"{jk}: CellJoints: ") for p in problems] == [True] * 4, problems
+    assert "robots[1] (ur10): cycle 4" in problems[0] and "robots[1]: robot 'ur5' named twice" in problems[3]
+    assert tw.raw == {"undecodable": 4}
+    scenes, frames, joints = _read_bodies(path, cell)
+    assert len(frames) == 1 and set(joints) == {("ur5", 5), ("ur10", 5)}  # the spoilt cycles made no view
+    with open(path, "rb") as f:
+        chans = {(ch.topic, ch.metadata.get("cellguard")) for _, ch, _ in make_reader(f).iter_messages() if ch.metadata.get("kind") == "joints"}
+    assert chans == {(jk, "raw"), (jk, None)}
+
+
 def test_bodies_once_and_their_frames_every_cycle_read_back_by_mcap(tmp_path, cell):
     from services.common.bodies import body_meshes, models_of
 
@@ -266,13 +325,12 @@ def test_bodies_once_and_their_frames_every_cycle_read_back_by_mcap(tmp_path, ce
     n = 50
     wrong_count = JointState(cell=CELL, robot="ur5", cycle=n, stamp_ns=T0 + n * 4 * MS, received_ns=T0, positions=(0.1,) * 5,
                              velocities=(0.0,) * 6, override=1.0, state="RUN")
-    j5, j10, t = keys.joints(CELL, "ur5"), keys.joints(CELL, "ur10"), T0 + 10**9
+    jk, t = keys.joints(CELL), T0 + 10**9
     late = [
-        (j5, encode(wrong_count), t),  # cycle 50: 5 values for 6 joints (a valid JointState all the same)
-        (j10, encode(joint("ur10", n, T0 + n * 4 * MS)), t + 1),
-        (j5, b"{not json", t + 2),
-        (j10, encode(joint("ur10", n + 1, T0 + (n + 1) * 4 * MS)), t + 3),
-        (j5, encode(joint("ur5", n + 1, T0 + (n + 1) * 4 * MS)), t + 4),
+        # cycle 50: 5 values for ur5's 6 joints (a valid CellJoints all the same)
+        (jk, encode(cell_joints(n, 0, wrong_count, joint("ur10", n, T0 + n * 4 * MS))), t),
+        (jk, b"{not json", t + 2),
+        (jk, encode(cell_joints(n + 1, T0 + (n + 1) * 4 * MS)), t + 3),
     ]
     path = tmp_path / "b.mcap"
     with open(path, "wb") as f:
@@ -329,13 +387,14 @@ def test_a_dynamic_obstacle_frame_follows_its_pose_messages(tmp_path):
     clamp = next(o for o in panel.obstacles if o.id == "clamp")
 
     def js(c):
-        return encode(JointState(cell="panel", robot="xarm7", cycle=c, stamp_ns=T0 + c * MS, received_ns=T0, positions=tuple(q0),
-                                 velocities=(0.0,) * 7, override=1.0, state="RUN"))
+        return encode(CellJoints(cell="panel", cycle=c, robots=(
+            JointState(cell="panel", robot="xarm7", cycle=c, stamp_ns=T0 + c * MS, received_ns=T0, positions=tuple(q0),
+                       velocities=(0.0,) * 7, override=1.0, state="RUN"),)))
 
     def pose(position, orientation=(0.0, 0.0, 0.0, 1.0), obstacle="clamp"):
         return encode(ObstaclePose(cell="panel", obstacle=obstacle, stamp_ns=T0, position=position, orientation=orientation))
 
-    jk, ck = keys.joints("panel", "xarm7"), keys.obstacle_pose("panel", "clamp")
+    jk, ck = keys.joints("panel"), keys.obstacle_pose("panel", "clamp")
     seq = [
         (jk, js(0), T0),
         (ck, pose((0.37, 0.0, 0.47), (0.0, 0.0, 0.6, 0.8)), T0 + 1),
@@ -405,7 +464,7 @@ def test_flushes_only_when_the_oldest_sample_is_due(tmp_path):
     with open(tmp_path / "f.mcap", "wb") as f:
         tw = TraceWriter(f, flush_interval_ns=250 * MS)
         assert not tw.tick(0)
-        tw.write(keys.joints(CELL, "ur5"), encode(joint("ur5", 1, T0)), T0)
+        tw.write(keys.joints(CELL), encode(cell_joints(1, T0)), T0)
         size = f.tell()
         assert not tw.tick(100 * MS)
         assert f.tell() == size  # the chunk is still in memory
@@ -435,10 +494,10 @@ def _cycles_by_topic(rows):
         kind = ch.metadata.get("kind")
         if kind in ("joints", "sim_truth"):
             d = json.loads(m.data)
-            n = d["cycle"] if kind == "joints" else d["tick"]
-            seqs[ch.topic].append(n)
-            times[ch.topic].append(m.log_time)
-            payloads[ch.topic][n] = m.data
+            for n in [d["cycle"]] if kind == "joints" else [t["tick"] for t in d["ticks"]]:
+                seqs[ch.topic].append(n)
+                times[ch.topic].append(m.log_time)
+                payloads[ch.topic][n] = m.data
     return seqs, times, payloads
 
 
@@ -468,8 +527,8 @@ def test_record_a_real_run_then_sigterm_and_kill9(spawn, router, zsession, tmp_p
     gw.wait_ready()
     rec_a.wait_ready()
     rec_b.wait_ready()
-    seen = []  # the test's own clock at each UR5 joint state on the bus
-    sub = zsession.declare_subscriber(keys.joints(CELL, "ur5"), lambda s: seen.append(time.monotonic()))
+    seen = []  # the test's own clock at each cycle's joints on the bus
+    sub = zsession.declare_subscriber(keys.joints(CELL), lambda s: seen.append(time.monotonic()))
     wait_for(lambda: seen and seen[-1] - seen[0] >= 3.0, "3 s of joint states on the bus")
 
     kill_ns = time.time_ns()
@@ -488,9 +547,9 @@ def test_record_a_real_run_then_sigterm_and_kill9(spawn, router, zsession, tmp_p
         summary = r.get_summary()
     assert summary is not None and summary.statistics.message_count == len(rows)
     seqs, times, payloads = _cycles_by_topic(rows)
-    ur5, ur10, tr = keys.joints(CELL, "ur5"), keys.joints(CELL, "ur10"), keys.sim_truth(CELL)
-    assert set(seqs) >= {ur5, ur10, tr}, sorted(seqs)
-    for topic, nominal in ((ur5, 500), (ur10, 500), (tr, 500)):
+    jt, tr = keys.joints(CELL), keys.sim_truth(CELL)
+    assert set(seqs) >= {jt, tr}, sorted(seqs)
+    for topic, nominal in ((jt, 500), (tr, 500)):
         span = (times[topic][-1] - times[topic][0]) / 1e9
         assert span > 2.5, (topic, span)
         rate = (len(seqs[topic]) - 1) / span
@@ -499,20 +558,24 @@ def test_record_a_real_run_then_sigterm_and_kill9(spawn, router, zsession, tmp_p
     assert info.complete and info.cell_text == open(TWO_ARM).read()
     assert set(info.metadata) >= {"cellguard", "cellguard.files", "cellguard.summary"}
     assert info.metadata["cellguard.summary"]["messages"] == str(len(rows))
-    assert {s.name for s in info.schemas.values()} >= {"JointState", "SimTruth"}
+    assert {s.name for s in info.schemas.values()} >= {"CellJoints", "SimTruth"}
     alive = {c.topic for c in info.channels.values() if c.metadata.get("kind") == "alive"}
     assert any("/alive/gateway/" in t for t in alive) and any("/alive/sim/" in t for t in alive), alive
 
-    # the cell's bodies for Foxglove: the meshes once before any frame, the frames of every whole joint cycle
+    # the cell's bodies for Foxglove: the meshes once before any frame, the frames of whole joint cycles at 50 Hz
     from services.common.bodies import models_of
 
     cell = load_cell(TWO_ARM)
     scenes = [m for _, ch, m in rows if ch.topic == viz_bodies_topic(CELL)]
     frames = [(m, json.loads(m.data)) for _, ch, m in rows if ch.topic == viz_transforms_topic(CELL)]
-    joints = {(js.robot, js.cycle): js for js in (decode(m.data, JointState) for _, ch, m in rows if ch.metadata.get("kind") == "joints")}
+    cycles = [decode(m.data, CellJoints) for _, ch, m in rows if ch.metadata.get("kind") == "joints"]
+    assert all([js.robot for js in cj.robots] == ["ur5", "ur10"] for cj in cycles)  # every cycle whole, in the cell's order
+    joints = {(js.robot, js.cycle): js for cj in cycles for js in cj.robots}
     whole = {c for (r, c) in joints if r == "ur5" and ("ur10", c) in joints}
     assert len(scenes) == 1 and frames and scenes[0].log_time <= min(m.log_time for m, _ in frames)
-    assert 0.99 * len(whole) <= len(frames) <= len(whole), (len(frames), len(whole))
+    # at the recorder's default view rate (50 Hz) of 500 Hz cycles: every tenth, by the cycles' stamps
+    span = (max(joints[("ur5", c)].stamp_ns for c in whole) - min(joints[("ur5", c)].stamp_ns for c in whole)) / 1e9
+    assert 0.95 * 50 * span <= len(frames) <= 50 * span + 2, (len(frames), span)
     _check_frames(cell, models_of(cell), frames[:: max(1, len(frames) // 25)], joints)
 
     # B was killed: no footer, yet everything up to its last flush reads back, same bytes as A got
@@ -522,7 +585,7 @@ def test_record_a_real_run_then_sigterm_and_kill9(spawn, router, zsession, tmp_p
     b_seqs, b_times, b_payloads = _cycles_by_topic(b_rows)
     last = max(m.log_time for _, _, m in b_rows)
     assert last >= kill_ns - 1_000_000_000, f"lost {(kill_ns - last) / 1e9:.2f} s before the kill"
-    for topic in (ur5, ur10, tr):
+    for topic in (jt, tr):
         have_a, have_b = set(seqs[topic]), set(b_seqs[topic])
         miss_a, miss_b = _missing(seqs[topic], times[topic]), _missing(b_seqs[topic], b_times[topic])
         # a cycle one recorder lost while the other got it was the recorder's loss

@@ -27,12 +27,13 @@ def test_replace_names_services_and_rejects_unknown_ones():
 
 
 def test_selection_by_key_expression_and_kind():
-    j5, j10 = keys.joints(CELL, "ur5"), keys.joints(CELL, "ur10")
-    sel = Selection(["cellguard/two_arm/robot/*/joints", "cellguard/two_arm/sim/**"])
-    assert sel.keep(j5, "joints") and sel.keep(j10, "joints") and sel.keep(keys.sim_truth(CELL), "sim_truth")
+    jk = keys.joints(CELL)
+    sel = Selection(["cellguard/two_arm/joints", "cellguard/two_arm/robot/*/closest", "cellguard/two_arm/sim/**"])
+    assert sel.keep(jk, "joints") and sel.keep(keys.closest(CELL, "ur10"), "closest") and sel.keep(keys.sim_truth(CELL), "sim_truth")
     assert not sel.keep(keys.override(CELL, "ur5"), "override")
+    assert not Selection(["cellguard/two_arm/robot/**"]).keep(jk, "joints")  # the joints are the cell's, no robot's
     everything = Selection([], parse_replace("decider"))
-    assert everything.keep(j5, "joints") and not everything.keep(keys.override(CELL, "ur5"), "override")
+    assert everything.keep(jk, "joints") and not everything.keep(keys.override(CELL, "ur5"), "override")
     assert not everything.keep(keys.alive(CELL, "gateway", "h-1"), "alive")  # liveliness is never replayed
     assert not everything.keep("cellguard/two_arm/viz/closest", channel_kind("cellguard/two_arm/viz/closest", {"kind": "viz"}))
     assert channel_kind(keys.closest(CELL, "ur5")) == "closest"
@@ -114,8 +115,8 @@ def test_replay_feeds_a_live_subscriber_in_order_with_the_recorded_payloads(spaw
     # everything but the liveliness records, same keys, same bytes, same order, the contract's encoding
     assert [(k, b) for k, b, _, _ in got] == [(k, b) for k, b, _ in msgs]
     assert {e for _, _, e, _ in got} == {"json"}
-    joints = [(k, b) for k, b, _, _ in got if k == keys.joints(CELL, "ur5")]
-    assert joints == [(k, b) for k, b, _ in msgs if k == keys.joints(CELL, "ur5")]
+    joints = [(k, b) for k, b, _, _ in got if k == keys.joints(CELL)]
+    assert joints == [(k, b) for k, b, _ in msgs if k == keys.joints(CELL)] and joints
     # original timing: the recorded span is kept (generously: the machine is shared)
     arrival_span = got[-1][3] - got[0][3]
     assert arrival_span > 0.8 * SPAN_S, arrival_span
@@ -125,10 +126,10 @@ def test_replay_feeds_a_live_subscriber_in_order_with_the_recorded_payloads(spaw
 def test_only_and_replace_filter_and_speed_zero_is_fast(spawn, router, zsession, trace):
     path, msgs = trace
     ls = Listener(zsession)
-    p = spawn(["replay", path, "--speed", "0", "--only", "cellguard/two_arm/robot/*/joints", "--connect", router, "--wait", "5"])
+    p = spawn(["replay", path, "--speed", "0", "--only", "cellguard/two_arm/joints", "--connect", router, "--wait", "5"])
     got = ls.drain(p)
     assert p.p.wait(10) == 0
-    want = [(k, b) for k, b, _ in msgs if k.endswith("/joints")]
+    want = [(k, b) for k, b, _ in msgs if k == keys.joints(CELL)]
     assert [(k, b) for k, b, _, _ in got] == want
     assert got[-1][3] - got[0][3] < 0.5 * SPAN_S  # much faster than real time
     assert f"replay: {len(want)} messages" in p.output()

@@ -127,7 +127,7 @@ def test_trace_latency_bench_reads_every_hop_of_a_real_run(trace):
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.splitlines()
     for robot in ("ur5", "ur10"):
-        for a, b in (("joints", "distance"), ("distance", "closest"), ("closest", "override"), ("joints", "override")):
+        for a, b in (("joints", "distance"), ("distance", "override"), ("distance", "closest"), ("joints", "override")):
             row = [ln for ln in lines if ln.split()[:4] == [robot, a, "->", b]]
             assert row, (robot, a, b, out.stdout)
             median = float(row[0].split("median")[1].split("ms")[0])
@@ -135,12 +135,12 @@ def test_trace_latency_bench_reads_every_hop_of_a_real_run(trace):
 
 
 def test_a_cycle_whose_joints_were_not_recorded_leaves_the_next_cycles_checkable(trace, tmp_path):
-    """Without one cycle's joints that cycle's Closest cannot be recomputed; the next one's acceleration is still
-    checked, against the recorded Closest before it."""
+    """Without one cycle's joints (its CellJoints lost) that cycle's Closest cannot be recomputed; the next one's
+    acceleration is still checked, against the recorded Closest before it."""
     dropped = {}
 
     def drop(topic, data):
-        if dropped or not topic.endswith("/ur10/joints"):
+        if dropped or topic != "cellguard/two_arm/joints":
             return None
         d = json.loads(data)
         if d["cycle"] < 150:
@@ -179,13 +179,13 @@ def test_an_undecodable_record_is_counted_and_fails_the_check(trace, tmp_path):
     hit = {}
 
     def garble(topic, data):
-        if hit or not topic.endswith("/ur5/joints"):
+        if hit or topic != "cellguard/two_arm/joints":
             return None
         d = json.loads(data)
         if d["cycle"] < 100:
             return None
         hit.update(topic=topic, cycle=d["cycle"])
-        return b'{"cell":"two_arm","robot":"ur5"}'  # no JointState
+        return b'{"cell":"two_arm","robot":"ur5"}'  # no CellJoints
 
     bad = tmp_path / "undecodable.mcap"
     rewrite(trace, bad, garble)
@@ -201,19 +201,19 @@ def test_the_check_counts_each_undecodable_record_by_kind(tmp_path):
     from protocol.messages import encode
     from services.common.cell import load_cell
     from services.replay.check import CheckResult, Undecodable, _load, check as check_trace
-    from test_recorder import CELL, MS, T0, joint, write_trace
+    from test_recorder import CELL, MS, T0, cell_joints, write_trace
 
-    good = [(keys.joints(CELL, "ur5"), encode(joint("ur5", c, T0 + c * 4 * MS)), T0 + c * 4 * MS) for c in range(3)]
-    bad = [(keys.joints(CELL, "ur5"), b"{not json", T0 + 20 * MS),
+    good = [(keys.joints(CELL), encode(cell_joints(c, T0 + c * 4 * MS)), T0 + c * 4 * MS) for c in range(3)]
+    bad = [(keys.joints(CELL), b"{not json", T0 + 20 * MS),
            (keys.override(CELL, "ur10"), b'{"cell":"two_arm"}', T0 + 21 * MS),
-           (keys.joints(CELL, "ur10"), b"[]", T0 + 22 * MS),
+           (keys.joints(CELL), b"[]", T0 + 22 * MS),
            ("cellguard/two_arm/no/such/key", b"anything", T0 + 23 * MS)]  # no message key: not the check's to decode
     path = tmp_path / "t.mcap"
     write_trace(path, good, extra=bad, cell=load_cell(TWO_ARM))
     res = CheckResult()
     assert len(_load(str(path), res)) == 3
     assert dict(res.undecodable) == {"joints": 2, "override": 1}
-    assert res.first_undecodable.startswith(f"on {keys.joints(CELL, 'ur5')} at log time {T0 + 20 * MS}:")
+    assert res.first_undecodable.startswith(f"on {keys.joints(CELL)} at log time {T0 + 20 * MS}:")
     with pytest.raises(Undecodable) as exc:
         check_trace(str(path))
     assert sum(exc.value.result.undecodable.values()) == 3 and "undecodable records on message keys: 3 (2 joints, 1 override)" in str(exc.value)

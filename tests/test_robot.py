@@ -106,3 +106,81 @@ def test_fk_matches_yourdfpy_scene_graph(cellfile, rid):
                 continue
             want = spec.base @ u.get_transform(frame_to=ln, frame_from=u.base_link)
             assert np.allclose(T[ln], want, atol=1e-12), ln
+
+
+SLIDE_URDF = """<?xml version="1.0"?>
+<robot name="slide">
+  <link name="base"><collision><geometry><box size="0.2 0.2 0.1"/></geometry></collision></link>
+  <link name="carriage"><collision><geometry><box size="0.1 0.1 0.1"/></geometry></collision></link>
+  <link name="arm"><collision><origin xyz="0.2 0 0"/><geometry><box size="0.4 0.05 0.05"/></geometry></collision></link>
+  <link name="mount"/>
+  <link name="finger"><collision><geometry><box size="0.02 0.02 0.06"/></geometry></collision></link>
+  <link name="finger2"><collision><geometry><box size="0.02 0.02 0.06"/></geometry></collision></link>
+  <joint name="rail" type="prismatic">
+    <parent link="base"/><child link="carriage"/><origin xyz="0 0 0.1" rpy="0.1 0.2 0.3"/><axis xyz="1 0 0"/>
+    <limit lower="-0.5" upper="0.5" velocity="1" effort="1"/>
+  </joint>
+  <joint name="turn" type="revolute">
+    <parent link="carriage"/><child link="arm"/><origin xyz="0 0 0.1" rpy="0 0.3 0"/><axis xyz="0 1 1"/>
+    <limit lower="-3" upper="3" velocity="2" effort="1"/>
+  </joint>
+  <joint name="fix" type="fixed"><parent link="arm"/><child link="mount"/><origin xyz="0.4 0 0" rpy="0 0 0.5"/></joint>
+  <joint name="grip" type="prismatic">
+    <parent link="mount"/><child link="finger"/><origin xyz="0 0.02 0"/><axis xyz="0 1 0"/>
+    <limit lower="0" upper="0.04" velocity="0.1" effort="1"/>
+  </joint>
+  <joint name="grip2" type="prismatic">
+    <parent link="mount"/><child link="finger2"/><origin xyz="0 -0.02 0"/><axis xyz="0 1 0"/>
+    <limit lower="-0.04" upper="0" velocity="0.1" effort="1"/>
+    <mimic joint="grip" multiplier="-1" offset="0.001"/>
+  </joint>
+</robot>
+"""
+
+SLIDE_CELL = """cell: slide
+rate_hz: 100
+robots:
+  - id: s
+    urdf: slide.urdf
+    base: {xyz: [0.1, -0.2, 0.3], rpy: [0.0, 0.0, 0.7]}
+    program:
+      waypoints:
+        - {q: [0.0, 0.0, 0.0]}
+obstacles:
+  - id: block
+    shape: box
+    size: [0.1, 0.1, 0.1]
+    pose: {xyz: [1.0, 1.0, 0.0]}
+policy:
+  kind: constant
+"""
+
+
+@pytest.mark.parametrize("which", ["ur5", "xarm7", "slide"])
+def test_poses_are_the_joint_by_joint_products_bit_for_bit(which, two_arm, panel, tmp_path):
+    """poses() forms every joint's factor at once: the same values, to the bit, as the definition taken joint by joint
+    (parent @ (M0 + cos v Mc + sin v Ms), parent @ (M0 + v Ms), parent @ M0), revolute, prismatic, mimic and fixed."""
+    from services.common.robot import TOOL_LINK
+
+    if which == "slide":
+        (tmp_path / "slide.urdf").write_text(SLIDE_URDF)
+        (tmp_path / "cell.yaml").write_text(SLIDE_CELL)
+        spec = load_cell(tmp_path / "cell.yaml").robots[0]
+    else:
+        spec = (two_arm if which == "ur5" else panel).robot(which)
+    m = RobotModel(spec)
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        q = tuple(float(rng.uniform(max(j.lower, -3), min(j.upper, 3))) for j in spec.joints)
+        want = {m.root: spec.base}
+        for j, (M0, Mc, Ms) in zip(m._chain, m._factors):
+            v = None if j.kind == "fixed" else q[j.index] * j.multiplier + j.offset
+            X = M0 if v is None else M0 + math.cos(v) * Mc + math.sin(v) * Ms if j.kind == "revolute" else M0 + v * Ms
+            want[j.child] = want[j.parent] @ X
+        if spec.tool:
+            want[TOOL_LINK] = want[spec.tool.link] @ spec.tool.pose
+        got = m.poses(q)
+        assert list(got) == list(want)
+        assert all(got[k].tobytes() == want[k].tobytes() for k in want)
+    if which == "slide":
+        assert [j.kind for j in m._chain] == ["prismatic", "revolute", "fixed", "prismatic", "prismatic"]

@@ -10,11 +10,11 @@ import pytest
 
 from conftest import TWO_ARM
 from protocol import keys
-from protocol.messages import JointState, Resume, decode, encode
+from protocol.messages import CellJoints, JointState, Resume, decode, encode
 from services.common.foxglove_view import GREEN, RED
 from services.ros2 import rmw_zenoh as rz
 from services.ros2.core import EMPTY, JOINT_STATE, MARKER, Ros2Bridge, typestore
-from test_recorder import CELL, MS, T0, closest, joint, override
+from test_recorder import CELL, MS, T0, cell_joints, closest, joint, override
 
 # The ROS 2 definitions of the message types the test's ROS 2 node uses, as a ROS 2 install has them
 # (less comments): zenoh-ros2-sdk computes their RIHS01 hashes itself, independently of rosbags.
@@ -67,8 +67,11 @@ def test_joint_states_state_override_and_marker_in_cdr(cell, store):
     b = Ros2Bridge(cell, store)
     t = T0 + 123_456_789
     js = joint("ur5", 4, t)
-    (j, s) = b.on_sample(keys.joints(CELL, "ur5"), encode(js))
+    # one message a cycle in, each robot's own topics out, in the cell's order
+    (j, s, j10, s10) = b.on_sample(keys.joints(CELL), encode(cell_joints(4, t)))
     assert (j.topic, s.topic) == ("/cellguard/two_arm/ur5/joint_states", "/cellguard/two_arm/ur5/state") and j.stamp_ns == t
+    assert (j10.topic, s10.topic) == ("/cellguard/two_arm/ur10/joint_states", "/cellguard/two_arm/ur10/state") and j10.stamp_ns == t
+    assert list(store.deserialize_cdr(j10.cdr, JOINT_STATE).name) == cell.robot("ur10").joint_names
     m = store.deserialize_cdr(j.cdr, JOINT_STATE)
     assert m.name == cell.robot("ur5").joint_names and list(m.position) == list(js.positions) and list(m.velocity) == list(js.velocities)
     assert (m.header.stamp.sec, m.header.stamp.nanosec) == divmod(t, 10**9) and len(m.effort) == 0
@@ -94,12 +97,17 @@ def test_resume_and_refusals(cell, store):
     assert key == keys.resume(CELL, "ur10") and req == Resume(cell=CELL, robot="ur10", stamp_ns=T0, source="cellguard-ros2@h-1")
     assert b.on_resume("/cellguard/two_arm/ur7/resume", empty, T0, "x") is None
     assert b.on_resume("/cellguard/two_arm/ur5/resume", b"\x00", T0, "x") is None  # not CDR
-    assert b.on_sample(keys.joints(CELL, "ur5"), b"{") == []
-    assert b.on_sample(keys.joints(CELL, "ur10"), encode(joint("ur5", 1, T0))) == []
+    jk = keys.joints(CELL)
+    assert b.on_sample(jk, b"{") == []
+    assert b.on_sample(jk, encode(joint("ur5", 1, T0))) == []  # a JointState alone is no CellJoints
+    other = CellJoints(cell="other", cycle=1, robots=(msgspec.structs.replace(joint("ur5", 1, T0), cell="other"),))
+    assert b.on_sample(jk, encode(other)) == []
     short = msgspec.structs.replace(joint("ur5", 1, T0), positions=(0.0,) * 5)
-    assert b.on_sample(keys.joints(CELL, "ur5"), encode(short)) == []
+    # each robot on its own: ur5's joints do not fit it, ur7 is no robot of the cell, ur10's go out
+    out = b.on_sample(jk, encode(cell_joints(1, T0, short, joint("ur7", 1, T0), joint("ur10", 1, T0))))
+    assert [o.topic for o in out] == ["/cellguard/two_arm/ur10/joint_states", "/cellguard/two_arm/ur10/state"]
     assert b.on_sample(keys.distance(CELL, "ur5", "0of1"), b"{}") == []
-    assert b.rejected == 6
+    assert b.rejected == 8
 
 
 def test_a_ros2_node_lists_the_topics_and_receives_the_cells_joint_states(spawn, router, zsession, cell, tmp_path):
@@ -120,7 +128,7 @@ def test_a_ros2_node_lists_the_topics_and_receives_the_cells_joint_states(spawn,
     domain = 7
 
     cells_joints: dict[tuple[str, int], JointState] = {}
-    jsub = zsession.declare_subscriber(keys.all_joints(CELL), zenoh.handlers.FifoChannel(100_000))
+    jsub = zsession.declare_subscriber(keys.joints(CELL), zenoh.handlers.FifoChannel(100_000))
     resumes = zsession.declare_subscriber(keys.resume(CELL, "ur5"), zenoh.handlers.FifoChannel(100))
     bridge = spawn(["ros2", TWO_ARM, "--domain", domain, "--connect", router], name="ros2")
     bridge.wait_ready(120)
@@ -162,8 +170,8 @@ def test_a_ros2_node_lists_the_topics_and_receives_the_cells_joint_states(spawn,
         sub.close()
         pub.close()
     while (s := jsub.try_recv()) is not None:
-        js = decode(s.payload.to_bytes(), JointState)
-        cells_joints[(js.robot, js.stamp_ns)] = js
+        for js in decode(s.payload.to_bytes(), CellJoints).robots:
+            cells_joints[(js.robot, js.stamp_ns)] = js
     jsub.undeclare()
     resumes.undeclare()
 

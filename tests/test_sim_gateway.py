@@ -13,7 +13,7 @@ import zenoh
 import factories
 from conftest import SERVICE_CELL as TWO_ARM, WAIT, cell_of, free_port
 from protocol import keys
-from protocol.messages import ControllerCommand, JointState, SimTruth, decode, encode
+from protocol.messages import CellJoints, ControllerCommand, JointState, SimTruth, decode, encode
 from services.common.program import trajectory
 
 CELL = "two_arm"
@@ -37,14 +37,15 @@ class Bus:
         self.zs = zs
         fifo = lambda: zenoh.handlers.FifoChannel(200_000)
         self.subs = [
-            (zs.declare_subscriber(keys.all_joints(CELL), fifo()), JointState, self._on_joints),
+            (zs.declare_subscriber(keys.joints(CELL), fifo()), CellJoints, self._on_cell_joints),
             (zs.declare_subscriber(keys.all_commands(CELL), fifo()), ControllerCommand, self.commands_append),
             (zs.declare_subscriber(keys.sim_truth(CELL), fifo()), SimTruth, self.truth_append),
         ]
-        self.joints: list[JointState] = []
+        self.messages: list[CellJoints] = []  # one a cycle, as the gateway put them
+        self.joints: list[JointState] = []  # their robots' JointStates, in order
         self.cycles: dict[int, dict[str, JointState]] = defaultdict(dict)
         self.commands: list[ControllerCommand] = []
-        self.truth: list[SimTruth] = []
+        self.truth: list = []  # the TruthTicks of every SimTruth, in order
         self.policy = None  # (value, hold), or cycle -> (value, hold), decided each cycle; None: stay silent
         self.extra = None  # callable(cycle): more to publish after the decision (bad overrides)
         self.decided: dict[int, tuple[float, bool]] = {}
@@ -53,8 +54,13 @@ class Bus:
     def commands_append(self, c):
         self.commands.append(c)
 
-    def truth_append(self, t):
-        self.truth.append(t)
+    def truth_append(self, t: SimTruth):
+        self.truth.extend(t.ticks)
+
+    def _on_cell_joints(self, m: CellJoints):
+        self.messages.append(m)
+        for js in m.robots:
+            self._on_joints(js)
 
     def _on_joints(self, js: JointState):
         self.joints.append(js)
@@ -172,6 +178,9 @@ def test_joint_states_at_the_cell_rate_and_no_overrides_means_hold(spawn, router
     rate = len(cycles) / ((t1 - t0) / 1e9)
     assert rate >= 0.8 * RATE, f"{rate:.1f} Hz"
     assert cycles == list(range(cycles[0], cycles[-1] + 1)), "cycles must be consecutive"
+    # one message a cycle, every robot's joints in it in the cell's order
+    msgs = [m for m in bus.messages if m.cycle in cycles]
+    assert [m.cycle for m in msgs] == cycles and all([js.robot for js in m.robots] == list(ROBOTS) for m in msgs)
     for c in cycles[1:-1]:
         pair = bus.cycles[c]
         assert set(pair) == set(ROBOTS)

@@ -14,10 +14,9 @@ import msgspec
 import pytest
 import zenoh
 
-from conftest import ROOT, TWO_ARM, WAIT, free_port, wait_for
+from conftest import ROOT, TWO_ARM, WAIT, free_port, keeping, wait_for
 from protocol import keys
-from protocol.errors import ProtocolError
-from protocol.messages import ControllerCommand, JointState, Override, SimTruth, decode, encode
+from protocol.messages import CellJoints, ControllerCommand, Override, SimTruth, encode
 from services.common.cell import load_cell
 from services.common.zenoh_io import make_config
 
@@ -94,20 +93,13 @@ def test_only_the_deciders_identity_reaches_the_gateway(spawn, certs, tmp_path):
     seen = {"commands": [], "overrides": [], "truth": [], "joints": []}
 
     def keep(cls, into):
-        def cb(s):
-            try:
-                m = decode(s.payload.to_bytes(), cls)
-            except ProtocolError:
-                return
-            with lock:
-                seen[into].append(m)
-        return cb
+        return keeping(cls, seen[into], lock)
 
     # watching from the start: the held robot is told HOLD once, when the gateway first decides
     subs = [mon.declare_subscriber(keys.all_commands(cell.name), keep(ControllerCommand, "commands")),
             mon.declare_subscriber(keys.all_overrides(cell.name), keep(Override, "overrides")),
             mon.declare_subscriber(keys.sim_truth(cell.name), keep(SimTruth, "truth")),
-            mon.declare_subscriber(keys.all_joints(cell.name), keep(JointState, "joints"))]
+            mon.declare_subscriber(keys.joints(cell.name), keep(CellJoints, "joints"))]
 
     procs = {}
     for r in cell.robots:
@@ -160,8 +152,9 @@ def test_only_the_deciders_identity_reaches_the_gateway(spawn, certs, tmp_path):
         assert "rejected an override" not in gw_log and "two deciders" not in gw_log, gw_log[-2000:]
         with lock:
             mine = [c for c in seen["commands"] if c.robot == held]
-            q0 = seen["truth"][0].robots[held]
-            drift = max(max(abs(a - b) for a, b in zip(t.robots[held], q0)) for t in seen["truth"])
+            ticks = [t for m in seen["truth"] for t in m.ticks]
+            q0 = ticks[0].robots[held]
+            drift = max(max(abs(a - b) for a, b in zip(t.robots[held], q0)) for t in ticks)
         assert mine and all(c.hold for c in mine) and drift == 0.0
         assert [o for o in seen["overrides"] if o.robot == held and o.stamp_ns > t0 and not o.hold]  # it did put them
         # the decider's identity is let through; another instance of it is a second decider: every robot held

@@ -78,6 +78,9 @@ def test_the_foxglove_scene_topics_carry_foxgloves_schema_names(node, trace):  #
     assert schema[viz_bodies_topic(CELL)] == SCENE_UPDATE == "foxglove.SceneUpdate"
     assert schema[viz_topic(CELL)] == SCENE_UPDATE
     assert schema[viz_transforms_topic(CELL)] == FRAME_TRANSFORMS == "foxglove.FrameTransforms"
+    # the joints: one topic for the cell, a CellJoints a cycle (its robots' JointStates inside), no topic per robot
+    assert schema["cellguard/two_arm/joints"] == "CellJoints" and not [t for t in schema if t.endswith("/joints") and "/robot/" in t]
+    assert got["counts"]["cellguard/two_arm/joints"] > 100
     assert {t for t in schema if "/viz/" in t} == {viz_bodies_topic(CELL), viz_topic(CELL), viz_transforms_topic(CELL)}
     assert got["counts"][viz_bodies_topic(CELL)] == 1
     assert got["counts"][viz_transforms_topic(CELL)] > 100 and got["counts"][viz_topic(CELL)] > 100

@@ -46,6 +46,24 @@ def test_worker_reports_the_engine_answer(two_arm, scene):
     assert w.compute() is None  # each cycle once
 
 
+def test_a_worker_fed_the_robots_of_one_cell_joints_reports_as_fed_one_joint_state_each(two_arm):
+    """The gateway's one message a cycle, through the codec, to the step element by element: the same reports, cycle after
+    cycle, as JointStates that came one a sample (schema version 3), moving robots included."""
+    from protocol.messages import CellJoints, decode, encode
+
+    rng = np.random.default_rng(8)
+    per_robot, per_cycle = Worker(two_arm, "ur10"), Worker(two_arm, "ur10")
+    for c in range(1, 8):
+        states = tuple(js(two_arm, r, c, (np.array(q) + rng.uniform(-0.1, 0.1, 6)).tolist(), rng.uniform(-0.5, 0.5, 6).tolist())
+                       for r, q in (("ur5", Q5), ("ur10", Q10)))
+        for s in states:
+            assert per_robot.on_joints(decode(encode(s), JointState)) is None
+        for s in decode(encode(CellJoints(cell=two_arm.name, cycle=c, robots=states)), CellJoints).robots:
+            assert per_cycle.on_joints(s) is None
+        a, b = per_robot.compute(), per_cycle.compute()
+        assert a.inputs == {"ur5": c, "ur10": c} and replace(a, compute_ns=0) == replace(b, compute_ns=0)
+
+
 def test_worker_takes_the_newest_cycle_and_counts_skips(two_arm, scene):
     w = Worker(two_arm, "ur5", scene=scene)
     for c in (1, 2, 3, 4):

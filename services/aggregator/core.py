@@ -13,7 +13,6 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import msgspec
-import numpy as np
 
 from protocol.keys import shard_name
 from protocol.messages import Closest, DistanceReport, SelfPair
@@ -131,10 +130,9 @@ class Aggregator:
         r = self.robots[robot]
         if after is not None:
             r.last_stamp_ns, r.last_speed, r.last_accel = after.stamp_ns, after.link_speed, after.link_accel
-            gap = np.array(after.other_point) - np.array(after.point)  # as _publish computes it
-            norm = float(np.linalg.norm(gap))
-            if norm > 1e-9:
-                r.last_normal = tuple(float(x) for x in gap / norm)
+            n = _unit(after.point, after.other_point)  # as _publish computes it
+            if n is not None:
+                r.last_normal = n
         r.pending.clear()
         r.last_cycle = -1
 
@@ -145,7 +143,6 @@ class Aggregator:
         return why
 
     # output -----------------------------------------------------------------------------
-    @np.errstate(over="ignore", invalid="ignore")  # absurd velocities overflow: caught below, published as incomplete
     def _publish(self, rid: str, cycle: int, complete: bool) -> Closest:
         r = self.robots[rid]
         c = r.pending.get(cycle) or _Cycle(0)
@@ -166,25 +163,22 @@ class Aggregator:
                 approach_speed=0.0, link_speed=0.0, link_accel=0.0, link_jerk=0.0, complete=False,
                 missing=missing + tuple(f"unknown:{u}" for u in unknown),
             )
-        p = np.array(best.point)
-        q = np.array(best.other_point)
-        vp = np.array(best.point_velocity)
-        vq = np.array(best.other_velocity)
-        gap = q - p
-        norm = float(np.linalg.norm(gap))
+        # Three-vectors in plain float arithmetic (numpy's per-call overhead was most of this step). Absurd velocities
+        # overflow to inf or nan here, never raise: caught below, published as incomplete.
+        vp, vq = best.point_velocity, best.other_velocity
+        unit = _unit(best.point, best.other_point)
         if not best.exact:
             # A bound's points are two points fixed to the bodies, not a closest pair: no separation direction,
             # so the full relative speed counts as closing (as in contact), which never understates it.
             n = None
-        elif norm > 1e-9:
-            n = gap / norm
-            r.last_normal = tuple(float(x) for x in n)
+        elif unit is not None:
+            n = r.last_normal = unit
         elif r.last_normal is not None:
-            n = np.array(r.last_normal)  # in contact the separation direction is last cycle's
+            n = r.last_normal  # in contact the separation direction is last cycle's
         else:
             n = None
         approach = closing_speed(vp, vq, n)
-        speed = float(np.linalg.norm(vp))
+        speed = _norm(vp)
         sp = _self_pair(c.reports.values())
         exact = all(rep.exact for rep in c.reports.values())
         # every shard's true minimum is at most its distance + gap: the robot's lies below the least of them
@@ -218,11 +212,27 @@ def _largest(reports, field: str) -> float | None:
     return None if any(v is None for v in speeds) else max(speeds)
 
 
-def closing_speed(vp: np.ndarray, vq: np.ndarray, n: np.ndarray | None) -> float:
+def closing_speed(vp, vq, n) -> float:
     """How fast two points close in along the unit separation ``n`` (positive when closing); with no direction
-    (contact) the full relative speed."""
-    rel = vp - vq
-    return float(rel @ n) if n is not None else float(np.linalg.norm(rel))
+    (contact) the full relative speed. Three-vectors as sequences of floats."""
+    rel = _sub(vp, vq)
+    return rel[0] * n[0] + rel[1] * n[1] + rel[2] * n[2] if n is not None else _norm(rel)
+
+
+def _sub(a, b) -> tuple[float, float, float]:
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _unit(a, b) -> tuple[float, float, float] | None:
+    """The unit vector from ``a`` to ``b``; None where they (nearly) coincide (contact: no direction)."""
+    gap = _sub(b, a)
+    norm = _norm(gap)
+    return (gap[0] / norm, gap[1] / norm, gap[2] / norm) if norm > 1e-9 else None
+
+
+def _norm(v) -> float:
+    """Euclidean length, as numpy's norm computes it (no rescaling: a sum of squares past the float range is inf)."""
+    return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 
 
 def _self_pair(reports) -> SelfPair | None:
@@ -231,11 +241,9 @@ def _self_pair(reports) -> SelfPair | None:
     if not pairs:
         return None
     s = min(pairs, key=lambda sp: sp.distance)
-    gap = np.array(s.other_point) - np.array(s.point)
-    norm = float(np.linalg.norm(gap))
     # in contact (coincident points): no direction, the full relative speed counts as closing
-    approach = closing_speed(np.array(s.point_velocity), np.array(s.other_velocity), gap / norm if norm > 1e-9 else None)
-    return msgspec.structs.replace(s, approach_speed=approach)
+    n = _unit(s.point, s.other_point)
+    return msgspec.structs.replace(s, approach_speed=closing_speed(s.point_velocity, s.other_velocity, n))
 
 
 def _t(v) -> tuple[float, float, float]:

@@ -21,24 +21,13 @@ def add_arguments(p) -> None:
     add_zenoh_arguments(p)
 
 
-def run(args) -> int:
-    from services.aggregator.core import Aggregator
+def subscribe_reports(svc, agg, emit, clock) -> None:
+    """Feed every shard's DistanceReport of ``agg``'s cell to ``agg``; ``emit(closests)`` gets what each completes.
 
-    from services.common.cellshare import service_cell
-
-    try:
-        cell, session = service_cell(args)
-    except CellError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    # Four cycles: a worker that skips a cycle (it always works on the newest) still lands in time.
-    deadline_s = (args.deadline_ms / 1000.0) if args.deadline_ms else 4.0 / cell.rate_hz
-    if not deadline_s > 0:
-        print("error: --deadline-ms must be > 0", file=sys.stderr)
-        return 2
-    agg = Aggregator(cell, int(deadline_s * 1e9))
-    svc = Service("aggregator", args, session=session)
-
+    Only the reports: they carry the witness velocities and which cycles they used (every other
+    subscription would cost the process about 0.1 ms of CPU a sample). A report on a key that is not
+    its own robot's and shard's, or that does not decode, is refused and never reaches the step.
+    """
     def on_report(sample) -> None:
         where = str(sample.key_expr)
         try:
@@ -51,11 +40,35 @@ def run(args) -> int:
             return svc.refuse("malformed", where, str(exc))
         if (msg.robot, msg.shard) != (k.robot, k.shard):
             return svc.refuse("key", where, f"report of {msg.robot}/{msg.shard} on the key of {k.robot}/{k.shard}")
-        closest, why = agg.on_report(msg, time.time_ns())
+        closest, why = agg.on_report(msg, clock())
         if why:
             svc.refuse(agg.last_refusal, where, why)
-        publish(closest)
+        emit(closest)
 
+    svc.subscribe(keys.all_distances(agg.cell.name), on_report)
+
+
+def default_deadline_s(cell) -> float:
+    """Four cycles: a worker that skips a cycle (it always works on the newest) still lands in time."""
+    return 4.0 / cell.rate_hz
+
+
+def run(args) -> int:
+    from services.aggregator.core import Aggregator
+
+    from services.common.cellshare import service_cell
+
+    try:
+        cell, session = service_cell(args)
+    except CellError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    deadline_s = (args.deadline_ms / 1000.0) if args.deadline_ms else default_deadline_s(cell)
+    if not deadline_s > 0:
+        print("error: --deadline-ms must be > 0", file=sys.stderr)
+        return 2
+    agg = Aggregator(cell, int(deadline_s * 1e9))
+    svc = Service("aggregator", args, session=session)
     count = {"published": 0, "incomplete": 0}
 
     def publish(closest, incomplete: bool = False) -> None:
@@ -64,9 +77,7 @@ def run(args) -> int:
             count["published"] += 1
             count["incomplete"] += incomplete
 
-    # Only the reports: they carry the witness velocities and which cycles they used (every
-    # other subscription would cost this process about 0.1 ms of CPU a sample).
-    svc.subscribe(keys.all_distances(cell.name), on_report)
+    subscribe_reports(svc, agg, publish, time.time_ns)
     svc.alive(cell.name)
     # Wake at least a few times per deadline so incomplete cycles go out on time.
     wait = max(min(deadline_s / 4, 0.05), 0.0005)

@@ -80,6 +80,8 @@ class Scene:
     def __init__(self, cell: Cell, models: dict[str, RobotModel] | None = None):
         self.cell = cell
         self._gen = 0  # bumped whenever a pose or an enabled flag changes
+        self._pose_ver = 0  # bumped whenever a pose changes (what the pose-derived caches below are keyed on)
+        self._enabled_ver = 0  # bumped whenever an enabled flag changes
         self._answers: dict = {}  # (robot, links) -> (generation, QueryResult)
         self._obstacle_pose: dict[str, bytes] = {}
         self.models = models or {r.id: RobotModel(r) for r in cell.robots}
@@ -111,6 +113,7 @@ class Scene:
         self._anchor_of = np.repeat(np.arange(len(bodies)), [len(b.anchor) for b in bodies])
         starts = np.concatenate(([0], np.cumsum([len(b.anchor) for b in bodies])))
         self._anchor_rows = [np.arange(starts[k], starts[k + 1]) for k in range(len(bodies))]
+        self._anchor_starts = starts[:-1]
         self._centre = np.array([b.center for b in bodies])
         self._radius = np.array([b.radius for b in bodies])
         self._solid = np.array([b.solid for b in bodies])
@@ -126,6 +129,20 @@ class Scene:
         self._part_r = np.array([b.radius for b in self._all])
         self._memory: dict[tuple, Memory] = {}  # query key -> what its last search left
         self._geo: dict[tuple, tuple] = {}
+        # Per query shape (own bodies, other bodies): index arrays and lists, built once (see _pairing).
+        self._pairings: dict[tuple, _Pairing] = {}
+        self._own: dict[tuple, list[Body]] = {}  # (robot, links) -> its bodies
+        self._others: dict[str, tuple] = {}  # robot -> (enabled version, the other bodies)
+        self._masks: dict[tuple, np.ndarray | None] = {}  # (robot, own links) -> _self_mask's answer
+        # Derived from the poses, once per pose version, whichever search asks first: every whole body's poses
+        # then (the memories' copy, one for every search at these poses), the motion since such a copy, and the
+        # anchor tests of the containment step.
+        self._snap: tuple | None = None  # (pose version, rotations, translations)
+        self._moved: tuple | None = None  # (pose version, the copy (R0, t0), _motion(R0, t0), its list)
+        self._anchored: tuple | None = None  # (pose version, anchors, anchor gaps, near)
+        self._frames: dict[str, tuple] = {}  # robot -> (its poses, per chain joint its axis and origin as floats)
+        self._rows: dict[str, np.ndarray] = {}  # robot -> its link bodies' rows in the pose arrays
+        self._link_names: dict[str, list[str]] = {}  # robot -> its link bodies' names
         # Self-collision is sought within this distance only: the closest pair of a robot's own links
         # when it is nearer, else none (every own pair proven farther).
         self.self_horizon = self_horizon(cell.policy)
@@ -152,15 +169,37 @@ class Scene:
         if self._q.get(rid) == qt:
             return  # the same joint values give the same poses: keep the cached answers
         self._gen += 1
+        self._pose_ver += 1
         T = m.poses(qt)
-        for b in self._link_bodies[rid]:
-            b.set_pose(T[b.link])
+        bodies = self._link_bodies[rid]
+        rows = self._rows.get(rid)
+        if rows is None:
+            rows = self._rows[rid] = np.array([self._index[b.name] for b in bodies], dtype=np.intp)
+        # every link's pose in one write (each body's _R/_t are views of these rows: Body.set_pose, for all at once)
+        if bodies:
+            P = np.array([T[b.link] for b in bodies])
+            self._Rs[rows] = P[:, :3, :3]
+            self._ts[rows] = P[:, :3, 3]
+        for b in bodies:
+            b.ver += 1
         self._q[rid] = qt
         self._poses[rid] = T
+        self._frames.pop(rid, None)
 
     def robot_poses(self, rid: str) -> dict[str, np.ndarray]:
         """link2cell of every link of a robot (geometry or not) at the joints last set, e.g. for point velocities."""
         return self._poses[rid]
+
+    def robot_frames(self, rid: str) -> tuple[dict[str, np.ndarray], list]:
+        """A robot's RobotModel.frames at the joints last set (its poses, per chain joint its axis and origin in the
+        cell frame, here as tuples of floats), worked out once per set of joints: for RobotModel.point_velocity."""
+        f = self._frames.get(rid)
+        if f is None:
+            T = self._poses[rid]
+            axes = [(None, None) if a is None else (tuple(a.tolist()), tuple(o.tolist()))
+                    for a, o in self.models[rid].joint_axes(T)]
+            f = self._frames[rid] = (T, axes)
+        return f
 
     def set_obstacle(self, oid: str, T: np.ndarray) -> None:
         T = np.asarray(T, dtype=float)
@@ -169,31 +208,49 @@ class Scene:
             return  # unchanged: keep the cached answers
         self._obstacle_pose[oid] = key
         self._gen += 1
+        self._pose_ver += 1
         self.whole[f"obstacle:{oid}"].set_pose(T)
 
     def set_enabled_robot(self, rid: str, on: bool) -> None:
         """Enable or disable every link of a robot (a robot whose joints are unknown is left out and reported)."""
-        for ln in self.models[rid].links:
-            self.set_enabled(f"{rid}:{ln}", on)
+        names = self._link_names.get(rid)
+        if names is None:
+            names = self._link_names[rid] = self._names(rid)
+        for name in names:
+            self.set_enabled(name, on)
 
     def set_enabled(self, name: str, on: bool) -> None:
         """Disable a body (e.g. an obstacle whose pose is unknown) so queries ignore it."""
         if self.enabled.get(name) != on:
             self._gen += 1
+            self._enabled_ver += 1
         self.enabled[name] = on
 
     def others(self, rid: str) -> list[Body]:
-        return [b for n, b in self.whole.items() if b.robot != rid and self.enabled[n]]
+        """Every enabled body not of robot ``rid`` (a list kept while no enabled flag changes: not to be changed)."""
+        hit = self._others.get(rid)
+        if hit is None or hit[0] != self._enabled_ver:
+            hit = self._others[rid] = (self._enabled_ver, [b for n, b in self.whole.items() if b.robot != rid and self.enabled[n]])
+        return hit[1]
 
     def own(self, rid: str, links=None) -> list[Body]:
+        """The bodies of robot ``rid``'s links (all, or those of ``links``) in the model's order (a list kept for
+        the next call: not to be changed)."""
+        key = (rid, None if links is None else tuple(links))
+        got = self._own.get(key)
+        if got is not None:
+            return got
         names = self._names(rid)
         if links is None:
-            return [self.whole[n] for n in names]
-        have = set(self.models[rid].links)
-        unknown = set(links) - have
-        if unknown:
-            raise KeyError(f"robot {rid} has no links {sorted(unknown)}")
-        return [self.whole[f"{rid}:{ln}"] for ln in self.models[rid].links if ln in set(links)]
+            got = [self.whole[n] for n in names]
+        else:
+            have = set(self.models[rid].links)
+            unknown = set(links) - have
+            if unknown:
+                raise KeyError(f"robot {rid} has no links {sorted(unknown)}")
+            got = [self.whole[f"{rid}:{ln}"] for ln in self.models[rid].links if ln in set(links)]
+        self._own[key] = got
+        return got
 
     def query(self, rid: str, links=None, budget: Budget | None = None) -> QueryResult:
         """Exact per-link minima of robot ``rid`` (optionally a subset of its links) against all other bodies.
@@ -256,7 +313,14 @@ class Scene:
 
     def _self_mask(self, rid: str, own: list[Body]) -> np.ndarray | None:
         """own x (all of the robot's bodies): True where the pair is checked for self-collision, each pair once
-        (with its first link among ``own``), or None when nothing is."""
+        (with its first link among ``own``), or None when nothing is (kept: not to be changed)."""
+        key = (rid, tuple(a.link for a in own))
+        if key in self._masks:
+            return self._masks[key]
+        self._masks[key] = mask = self._make_self_mask(rid, own)
+        return mask
+
+    def _make_self_mask(self, rid: str, own: list[Body]) -> np.ndarray | None:
         m = self.models[rid]
         pairs = m.self_pairs
         if not pairs:
@@ -278,11 +342,11 @@ class Scene:
         ``per_link``, else only what is closer than ``limit`` and beats the best found so far (None elsewhere).
         With a ``budget`` that runs out, a body not settled gets a lower bound marked inexact (see query)."""
         mem = self._memory.get(ckey)
-        okey = tuple(b.slot for b in others)
+        pg = self._pairing(own, others)
+        okey = pg.okey
         if mem is not None and mem.others == okey:
-            mv = self._motion(mem.R, mem.t)
-            move = mv.tolist()  # per slot, for the pair-by-pair lookups
-            da, db = mv[[a.slot for a in own]], mv[list(okey)]
+            mv, move = self._motion_since(mem.R, mem.t)  # move: per slot, for the pair-by-pair lookups
+            da, db = mv[pg.own_slots], mv[pg.other_slots]
             init = mem.rows - da[:, None] - db[None, :]
             if max(da.max(), db.max()) > MOTION_REFRESH:
                 np.maximum(init, self._bounds0(own, others), out=init)
@@ -294,7 +358,7 @@ class Scene:
             init[~mask] = math.inf  # pairs that are not checked never come up
         rows = init.tolist()
         search = PairSearch(self._exact, last, move, stats, budget)
-        inside = self._containment(own, others, mask, last.outside, search.learned.outside, move, stats, budget)
+        inside = self._containment(own, others, mask, last.outside, search.learned.outside, move, stats, budget, pg)
         out: list = [None] * len(own)
         best = limit
         # With a budget, the bodies nearest to something (by their smallest bound) get the time first.
@@ -313,11 +377,40 @@ class Scene:
             out[i] = r
         learned = search.finish()
         # rows now hold every pair's best proven bound of this query
-        self._memory[ckey] = Memory(self._Rs.copy(), self._ts.copy(), np.array(rows), okey, learned)
+        R, t = self._snapshot()
+        self._memory[ckey] = Memory(R, t, np.array(rows), okey, learned)
         return out
 
+    def _pairing(self, own: list[Body], others: list[Body]) -> "_Pairing":
+        """The index arrays and lists of a query shape (these own bodies against those others), built once."""
+        key = (tuple(b.slot for b in own), tuple(b.slot for b in others))
+        pg = self._pairings.get(key)
+        if pg is None:
+            ia = [self._index[b.name] for b in own]
+            ib = [self._index[b.name] for b in others]
+            pg = self._pairings[key] = _Pairing(
+                okey=key[1], own_slots=np.array(key[0], dtype=np.intp), other_slots=np.array(key[1], dtype=np.intp),
+                ia=ia, ib=ib, grid=np.ix_(ia, ib))
+        return pg
+
+    def _snapshot(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of every whole body's rotation and translation now, one pair per pose version (never changed:
+        every memory of a search at these poses holds the same pair, so the motion since is worked out once)."""
+        s = self._snap
+        if s is None or s[0] != self._pose_ver:
+            s = self._snap = (self._pose_ver, self._Rs.copy(), self._ts.copy())
+        return s[1], s[2]
+
+    def _motion_since(self, R0: np.ndarray, t0: np.ndarray) -> tuple[np.ndarray, list]:
+        """_motion(R0, t0) and its list, computed once per pose version for the snapshot (R0, t0) (see _snapshot)."""
+        m = self._moved
+        if m is None or m[0] != self._pose_ver or m[1] is not R0 or m[2] is not t0:
+            mv = self._motion(R0, t0)
+            m = self._moved = (self._pose_ver, R0, t0, mv, mv.tolist())
+        return m[3], m[4]
+
     def _containment(self, own: list[Body], others: list[Body], mask, carried: dict, outside: dict, move, stats: dict,
-                     budget: Budget | None = None) -> dict:
+                     budget: Budget | None = None, pg: "_Pairing | None" = None) -> dict:
         """Own bodies inside a solid other body, or holding one inside them: {row: contact PairResult}.
 
         With a ``budget`` that runs out, a pair left untested cannot be ruled out: its row gets distance 0
@@ -329,23 +422,20 @@ class Scene:
         outside its hull is a lower bound that, less the motion since, spares the test while it stays
         positive (``carried`` from the last query, ``outside`` collects this query's).
         """
-        ia = [self._index[b.name] for b in own]
-        ib = [self._index[b.name] for b in others]
-        src = self._anchor_of
-        anchors = np.einsum("kij,kj->ki", self._Rs[src], self._anchor) + self._ts[src]
-        centres = np.einsum("kij,kj->ki", self._Rs, self._centre) + self._ts
-        # [i, j]: own body i's nearest anchor to other centre j, less j's radius; d2 the other way round
-        d1 = self._anchor_gaps(anchors, ia, centres[ib], self._radius[ib])
-        d2 = self._anchor_gaps(anchors, ib, centres[ia], self._radius[ia]).T
-        near = ((d1 <= 1e-9) & self._solid[ib][None, :]) | ((d2 <= 1e-9) & self._solid[ia][:, None])
+        if pg is None:
+            pg = self._pairing(own, others)
+        anchors, gaps, near_all = self._anchor_tests()
+        ia, ib = pg.ia, pg.ib
+        near = near_all[pg.grid]
         if mask is not None:
             near &= mask
         hits: dict = {}
         for i, j in zip(*np.nonzero(near)):
+            i, j = int(i), int(j)
             if i in hits:
                 continue
             a, b = own[i], others[j]
-            for x, y, d in ((a, b, d1[i, j]), (b, a, d2[i, j])):
+            for x, y, d in ((a, b, gaps[ia[i], ib[j]]), (b, a, gaps[ib[j], ia[i]])):
                 if not y.solid or d > 1e-9:
                     continue
                 key = (x.slot, y.slot)
@@ -374,13 +464,20 @@ class Scene:
                 break
         return hits
 
-    def _anchor_gaps(self, anchors: np.ndarray, bodies: list[int], centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
-        """[k, j]: over the anchors of body ``bodies[k]``, the least |anchor - centres[j]| - radii[j]."""
-        rows = [self._anchor_rows[k] for k in bodies]
-        sel = np.concatenate(rows)
-        D = np.sqrt(((anchors[sel][:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)) - radii[None, :]
-        starts = np.concatenate(([0], np.cumsum([len(r) for r in rows])[:-1]))
-        return np.minimum.reduceat(D, starts, axis=0)
+    def _anchor_tests(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(every anchor in the cell frame, gaps, near) for every pair of whole bodies at the current poses, once per
+        pose version: gaps[a, b] is the least |anchor - centre of b| - radius of b over body a's anchors; near[a, b]
+        where an anchor of either lies within the bounding sphere of the other, and that other is solid."""
+        c = self._anchored
+        if c is None or c[0] != self._pose_ver:
+            src = self._anchor_of
+            anchors = np.einsum("kij,kj->ki", self._Rs[src], self._anchor) + self._ts[src]
+            centres = np.einsum("kij,kj->ki", self._Rs, self._centre) + self._ts
+            D = np.sqrt(((anchors[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)) - self._radius[None, :]
+            gaps = np.minimum.reduceat(D, self._anchor_starts, axis=0)
+            inner = (gaps <= 1e-9) & self._solid[None, :]
+            c = self._anchored = (self._pose_ver, anchors, gaps, inner | inner.T)
+        return c[1], c[2], c[3]
 
     @staticmethod
     def _outside(p: np.ndarray, b: Body) -> float:
@@ -466,6 +563,18 @@ class Scene:
                 best = (first, pr)
         res.self_pair = best
         return res
+
+
+@dataclass(slots=True)
+class _Pairing:
+    """A query shape's indices: its own bodies' and the other bodies' slots, and their rows in the pose arrays."""
+
+    okey: tuple  # the other bodies' slots (a memory is reused for the same ones)
+    own_slots: np.ndarray
+    other_slots: np.ndarray
+    ia: list  # own bodies' rows
+    ib: list  # other bodies' rows
+    grid: tuple  # np.ix_(ia, ib)
 
 
 def _settle(res: QueryResult, results) -> None:

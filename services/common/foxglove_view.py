@@ -190,10 +190,11 @@ class CellBodies:
     Geometry only from ``services.common.bodies``: ``body_meshes`` for the meshes in their own
     frames, ``body_poses`` (forward kinematics, no distance query) for the frames of a cycle once
     every robot's joints of that cycle are in. Dynamic obstacles are where their last ObstaclePose
-    put them, the others where the cell file does.
+    put them, the others where the cell file does. With ``period_ns`` a whole cycle stamped less than that after
+    the last one given frames is passed over (a view at a viewer's rate, not the loop's).
     """
 
-    def __init__(self, cell, models=None):
+    def __init__(self, cell, models=None, period_ns: int = 0):
         from services.common.bodies import body_meshes, models_of
 
         self.cell = cell
@@ -205,6 +206,8 @@ class CellBodies:
         self.obstacles: dict[str, object] = {}  # dynamic obstacle -> 4x4 from its last ObstaclePose
         self.skipped = 0  # cycles or poses that could not be posed (malformed values): left out of the view
         self._pending: dict[int, dict[str, tuple]] = {}  # cycle -> robot -> (positions, stamp_ns)
+        self.period_ns = period_ns
+        self._next_ns: int | None = None  # the earliest stamp of the next cycle given frames
 
     def scene(self, stamp_ns: int) -> bytes:
         """A foxglove.SceneUpdate with one entity per body: its triangles in its own frame, locked to that frame."""
@@ -257,7 +260,7 @@ class CellBodies:
         self.obstacles[msg.obstacle] = T
 
     def joints(self, msg) -> tuple[int, bytes] | None:
-        """Take a JointState; when it completes its cycle, ``(stamp_ns, FrameTransforms JSON)`` of that cycle."""
+        """Take a JointState (an element of a CellJoints); when it completes its cycle, ``(stamp_ns, FrameTransforms JSON)`` of that cycle."""
         if msg.cell != self.cell.name or msg.robot not in self.robots:
             return None
         got = self._pending.get(msg.cycle)
@@ -270,6 +273,9 @@ class CellBodies:
             return None
         for c in [c for c in self._pending if c <= msg.cycle]:  # this cycle, and earlier ones that can no longer be whole
             del self._pending[c]
+        stamp = max(t for _, t in got.values())
+        if self._next_ns is not None and self._next_ns - self.period_ns <= stamp < self._next_ns:
+            return None  # within the period of the last frames (a stamp before them is a new timeline: drawn)
         from services.common.bodies import body_poses
 
         try:
@@ -277,7 +283,6 @@ class CellBodies:
         except ValueError:  # malformed joints (count, non-finite): the recording goes on without this cycle's view
             self.skipped += 1
             return None
-        stamp = max(t for _, t in got.values())
         rows = {name: pose_row(T[:3].tolist()) for name, T in poses.items()}
         if not math.isfinite(sum(map(sum, rows.values()))):  # finite joints far out of range can overflow
             self.skipped += 1
@@ -285,6 +290,7 @@ class CellBodies:
         times = {owner: divmod(int(t), 1_000_000_000) for owner, (_, t) in got.items()}
         times["obstacle"] = divmod(int(stamp), 1_000_000_000)
         parts = [_TF % (*times[name.partition(":")[0]], self.frames[name], *row) for name, row in rows.items()]
+        self._next_ns = stamp + self.period_ns
         return stamp, ('{"transforms":[' + ",".join(parts) + "]}").encode()
 
 

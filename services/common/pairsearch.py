@@ -183,6 +183,7 @@ def _relative(a: Body, b: Body) -> np.ndarray:
 
 
 _SEARCH = object()  # PairSearch._bound_only: "search instead"
+_entry = tuple.__new__  # _entry(Entry, fields): an Entry without the keyword handling of Entry(...)
 
 
 def _never() -> bool:
@@ -297,9 +298,18 @@ class PairSearch:
                 for y in b.children if sb else (b,):
                     add(x, y, bound)
 
-        # whole pairs: their bounds (carried over or spheres) come in ``row``, which collects this query's
-        heap = [Entry(x, Stage.BOUND, j, link, others[j], None) for j, x in enumerate(row)]
-        tick = whole = len(heap)
+        # whole pairs: their bounds (carried over or spheres) come in ``row``, which collects this query's. Of the
+        # pairs at inf (never checked) one stands for all: the first to come up ends the search, as it alone does.
+        heap = []
+        spare = None
+        for j, x in enumerate(row):
+            if x < math.inf:
+                heap.append(_entry(Entry, (x, Stage.BOUND, j, link, others[j], None)))
+            elif spare is None:
+                spare = j
+        if spare is not None:
+            heap.append(_entry(Entry, (row[spare], Stage.BOUND, spare, link, others[spare], None)))
+        tick = whole = len(row)
         heapq.heapify(heap)
         while heap:
             if out():

@@ -111,7 +111,13 @@ class RobotModel:
         self._meshes: dict[str, trimesh.Trimesh] | None = None
         self._self_excluded: dict[tuple[str, str], str] | None = None
         self._factors = [_joint_factors(j) for j in self._chain]
-        self._speed_terms: tuple | None = None  # (bodies, self pairs) for speed_bounds, built on first use
+        # The same factors stacked by kind, so that poses() forms every joint's origin @ motion in a few array
+        # operations (element by element the same arithmetic as one joint at a time).
+        self._revolute = [k for k, j in enumerate(self._chain) if j.kind == "revolute"]
+        self._prismatic = [k for k, j in enumerate(self._chain) if j.kind == "prismatic"]
+        self._rev_factors = tuple(np.array([self._factors[k][i] for k in self._revolute]).reshape(-1, 4, 4) for i in range(3))
+        self._pri_factors = tuple(np.array([self._factors[k][i] for k in self._prismatic]).reshape(-1, 4, 4) for i in (0, 2))
+        self._speed_terms: tuple | None = None  # (bodies, self pairs, joint frames) for speed_bounds, built on first use
 
     def _joint_ancestors(self) -> dict[str, list[int]]:
         """For each link, the indices in the chain of the moving joints between the root and it."""
@@ -192,7 +198,7 @@ class RobotModel:
         q = np.asarray(q, dtype=float)
         if q.shape != (len(self.joint_names),):
             raise ValueError(f"robot {self.id}: expected {len(self.joint_names)} joint values, got {q.size}")
-        if not np.all(np.isfinite(q)):
+        if not np.isfinite(q).all():
             raise ValueError(f"robot {self.id}: joint values must be finite, got {q.tolist()}")
         return q
 
@@ -203,17 +209,25 @@ class RobotModel:
         joint's origin and motion, the tool's is its flange link's times ``tool.pose`` (tool2flange),
         and each body's mesh (``link_meshes``) is given in that body's own frame.
         """
+        chain = self._chain
+        # per moving joint origin @ motion: M0 + cos(v) Mc + sin(v) Ms (revolute), M0 + v Ms (prismatic), see _joint_factors
+        X: list = [f[0] for f in self._factors]  # fixed joints: M0
+        if self._revolute:
+            v = [q[chain[k].index] * chain[k].multiplier + chain[k].offset for k in self._revolute]
+            M0, Mc, Ms = self._rev_factors
+            R = M0 + np.array([math.cos(x) for x in v])[:, None, None] * Mc
+            R += np.array([math.sin(x) for x in v])[:, None, None] * Ms
+            for k, Rk in zip(self._revolute, R):
+                X[k] = Rk
+        if self._prismatic:
+            v = [q[chain[k].index] * chain[k].multiplier + chain[k].offset for k in self._prismatic]
+            M0, Ms = self._pri_factors
+            Pm = M0 + np.array(v, dtype=float)[:, None, None] * Ms
+            for k, Pk in zip(self._prismatic, Pm):
+                X[k] = Pk
         T = {self.root: self.spec.base}
-        cos, sin = math.cos, math.sin
-        for j, (M0, Mc, Ms) in zip(self._chain, self._factors):
-            P = T[j.parent]
-            if j.kind == "fixed":
-                T[j.child] = P @ M0
-            elif j.kind == "revolute":
-                v = q[j.index] * j.multiplier + j.offset
-                T[j.child] = P @ (M0 + cos(v) * Mc + sin(v) * Ms)
-            else:
-                T[j.child] = P @ (M0 + (q[j.index] * j.multiplier + j.offset) * Ms)
+        for j, x in zip(chain, X):
+            T[j.child] = T[j.parent] @ x
         if self.spec.tool:
             T[TOOL_LINK] = T[self.spec.tool.link] @ self.spec.tool.pose
         return T
@@ -221,8 +235,12 @@ class RobotModel:
     def frames(self, q) -> tuple[dict[str, np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
         """(link2cell for every link and the tool, per chain joint its (axis, origin) in the cell frame)."""
         T = self.fk(q)
-        axes = [(None, None) if j.kind == "fixed" else _joint_axis(j, T[j.child]) for j in self._chain]
-        return T, axes
+        return T, self.joint_axes(T)
+
+    def joint_axes(self, T: dict[str, np.ndarray]) -> list[tuple[np.ndarray, np.ndarray] | tuple[None, None]]:
+        """Per chain joint its (axis, origin) in the cell frame with the links at ``T`` (this model's ``poses(q)``),
+        (None, None) for a fixed one: the second half of ``frames``."""
+        return [(None, None) if j.kind == "fixed" else _joint_axis(j, T[j.child]) for j in self._chain]
 
     def fk(self, q) -> dict[str, np.ndarray]:
         """link2cell 4x4 of every link (and the tool) at joints q, checked (finite, one value per joint)."""
@@ -300,7 +318,7 @@ class RobotModel:
                 # per moving joint above the body: (chain index, q index, |multiplier|, origin frame or None if prismatic)
                 joints = [(k, self._chain[k].index, abs(self._chain[k].multiplier),
                            self._chain[k].child if self._chain[k].kind == "revolute" else None) for k in self._ancestors[ln]]
-                bodies.append((ln, joints, c, r))
+                bodies.append((ln, joints, tuple(c.tolist()), r))
             slot = {ln: i for i, (ln, _, _, _) in enumerate(bodies)}
             pairs = []
             for a, b in self.self_pairs:
@@ -309,22 +327,27 @@ class RobotModel:
                 only_a = tuple(i for i, j in enumerate(bodies[slot[a]][1]) if j[0] not in kb)
                 only_b = tuple(i for i, j in enumerate(bodies[slot[b]][1]) if j[0] not in ka)
                 pairs.append((slot[a], only_a, slot[b], only_b))
-            self._speed_terms = (bodies, pairs)
-        bodies, pairs = self._speed_terms
+            frames = tuple(sorted({j[3] for _, joints, _, _ in bodies for j in joints if j[3] is not None}))
+            self._speed_terms = (bodies, pairs, frames)
+        bodies, pairs, frames = self._speed_terms
         sqrt = math.sqrt
+        # Plain floats throughout (poses read as lists once): the same operations in the same order as on numpy
+        # scalars, without numpy's cost per element read and per operation.
+        rates = [abs(float(x)) for x in qd]
+        origin = {f: poses[f][:3, 3].tolist() for f in frames}  # a joint's origin is where its child frame has it
         terms: list[list[float]] = []
         best = 0.0
-        for ln, joints, c, r in bodies:
-            T = poses[ln]
-            cx = T[0, 0] * c[0] + T[0, 1] * c[1] + T[0, 2] * c[2] + T[0, 3]
-            cy = T[1, 0] * c[0] + T[1, 1] * c[1] + T[1, 2] * c[2] + T[1, 3]
-            cz = T[2, 0] * c[0] + T[2, 1] * c[1] + T[2, 2] * c[2] + T[2, 3]
+        for ln, joints, (c0, c1, c2), r in bodies:
+            (a0, a1, a2, a3), (b0, b1, b2, b3), (e0, e1, e2, e3), _ = poses[ln].tolist()
+            cx = a0 * c0 + a1 * c1 + a2 * c2 + a3
+            cy = b0 * c0 + b1 * c1 + b2 * c2 + b3
+            cz = e0 * c0 + e1 * c1 + e2 * c2 + e3
             per = []
             for _, qi, mult, frame in joints:
-                rate = abs(float(qd[qi])) * mult
+                rate = rates[qi] * mult
                 if frame is not None:
-                    o = poses[frame]  # the joint's origin is where its child frame has it
-                    per.append(rate * (sqrt((cx - o[0, 3]) ** 2 + (cy - o[1, 3]) ** 2 + (cz - o[2, 3]) ** 2) + r))
+                    ox, oy, oz = origin[frame]
+                    per.append(rate * (sqrt((cx - ox) ** 2 + (cy - oy) ** 2 + (cz - oz) ** 2) + r))
                 else:
                     per.append(rate)
             terms.append(per)
@@ -332,5 +355,5 @@ class RobotModel:
         closing = 0.0
         for ia, only_a, ib, only_b in pairs:
             ta, tb = terms[ia], terms[ib]
-            closing = max(closing, sum(ta[i] for i in only_a) + sum(tb[i] for i in only_b))
+            closing = max(closing, sum([ta[i] for i in only_a]) + sum([tb[i] for i in only_b]))
         return best, closing

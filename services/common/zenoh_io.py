@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import os
+import signal
 import socket
 import sys
 
@@ -160,14 +161,37 @@ class Inbox:
         self._subs.clear()
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def block_stop_signals() -> None:
+    """Block SIGINT and SIGTERM in the calling thread and in every thread started after it, so that a stop signal
+    stays pending for ``stop_flag``'s thread to collect. Called first thing in a service's (or the launcher's) process,
+    before Zenoh starts its threads (a thread keeps the mask it was started with).
+
+    A Python-level handler runs only when the main thread's eval loop notices the signal; with the binding's threads
+    taking the GIL in between, that was seen to miss a SIGTERM for good under load (a service that did not stop in 15 s
+    and was killed, waiting in its inbox all the while). ``sigwait`` hands the signal to a thread from the kernel.
+    """
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+
+
 def stop_flag():
-    """A flag set by SIGTERM/SIGINT, for a loop to end cleanly."""
-    import signal
+    """A flag set by SIGTERM/SIGINT, for a loop to end cleanly: collected by a thread in ``sigwait`` where
+    ``block_stop_signals`` ran, else by Python signal handlers (a service run inside a test process)."""
     import threading
 
     ev = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: ev.set())
+    if set(STOP_SIGNALS) <= signal.pthread_sigmask(signal.SIG_BLOCK, []):
+        def collect():
+            while True:
+                signal.sigwait(STOP_SIGNALS)
+                ev.set()
+
+        threading.Thread(target=collect, name="stop-signals", daemon=True).start()
+    else:
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, lambda *_: ev.set())
     return ev
 
 
@@ -193,7 +217,11 @@ def shutdown_watchdog(name: str, seconds: float = SHUTDOWN_S):
 
     Undeclaring and closing can block while Zenoh keeps retrying peers that go away at the same
     moment (every service of a cell stopped together); the service's own work is done by then.
+    The timer is a Python thread: should the teardown block while holding the GIL, it never runs, and
+    faulthandler's own (C) thread ends the process one second later instead, with status 1 and every
+    thread's Python stack on stderr, so the hang says where it was and a stop never waits for SIGKILL.
     """
+    import faulthandler
     import threading
 
     def fire():
@@ -205,6 +233,11 @@ def shutdown_watchdog(name: str, seconds: float = SHUTDOWN_S):
     t.daemon = True
     t.start()
     try:
+        faulthandler.dump_traceback_later(seconds + 1.0, exit=True)
+    except (OSError, ValueError):  # a stderr with no file descriptor (called inside a test's capture): the timer alone
+        pass
+    try:
         yield
     finally:
         t.cancel()
+        faulthandler.cancel_dump_traceback_later()

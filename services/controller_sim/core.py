@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from protocol import ascii as A
-from protocol.messages import ObstaclePose, SimTruth
+from protocol.messages import ObstaclePose, SimTruth, TruthTick
 from services.common.cell import Cell, RobotSpec
 from services.common.program import Trajectory, motion_pose, motion_velocity, trajectory
 
@@ -256,14 +256,17 @@ class ControllerSim:
 
     # --- Zenoh outputs ---------------------------------------------------------
 
-    def truth(self) -> SimTruth:
-        return SimTruth(
-            cell=self.cell.name,
+    def truth_tick(self) -> TruthTick:
+        """The ground truth of the tick just stepped (several go into one SimTruth: see ``truth``)."""
+        return TruthTick(
             tick=self.tick,
             stamp_ns=self.time_ns,
             robots={rid: tuple(r.positions.tolist()) for rid, r in self.robots.items()},
             obstacles=self._scripted_at(self.motion_time(self.time_ns)),
         )
+
+    def truth(self, ticks) -> SimTruth:
+        return SimTruth(cell=self.cell.name, ticks=tuple(ticks))
 
     def _scripted_at(self, t: float) -> dict[str, tuple[float, ...]]:
         out = {}

@@ -11,6 +11,7 @@ from services.common.cliargs import positive
 from services.common.zenoh_io import add_zenoh_arguments, warn
 
 MAX_CATCH_UP = 50  # ticks run back to back after a stall before the rest are skipped
+TRUTH_TICKS = 10  # ticks per SimTruth sample: 50 samples/s at 500 Hz for every subscriber, each tick within 20 ms
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -20,7 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tick-hz", type=_rate, default=500.0, metavar="HZ", help="controller tick rate (default 500)")
     p.add_argument("--override-ramp", type=positive, default=4.0, metavar="PER_S",
                    help="fastest change of the applied override, fraction per second (default 4.0: 0 to 100%% in 0.25 s)")
-    p.add_argument("--truth", action="store_true", help="publish SimTruth (joints of every robot) every tick")
+    p.add_argument("--truth", action="store_true",
+                   help=f"publish SimTruth: the joints of every robot at every tick, {TRUTH_TICKS} ticks per sample")
     p.add_argument("--no-obstacles", action="store_true", help="do not play the cell's scripted dynamic obstacles")
     p.add_argument("--obstacle-hz", type=_rate, default=100.0, metavar="HZ", help="obstacle pose rate (default 100)")
     p.add_argument("--start", choices=("run", "hold"), default="run",
@@ -74,6 +76,12 @@ def run(args: argparse.Namespace) -> int:
     now = clock()
     sim.start_ns = sim.time_ns = now
     next_pose = now
+    ticks = []  # truth of the ticks not yet published
+
+    def publish_truth() -> None:
+        if ticks:
+            svc.out.put(truth_key, sim.truth(ticks), block=True)
+            ticks.clear()
 
     def turn() -> None:
         nonlocal next_pose
@@ -82,7 +90,9 @@ def run(args: argparse.Namespace) -> int:
         while sim.due(now):
             sim.step()
             if args.truth:
-                svc.out.put(truth_key, sim.truth(), block=True)
+                ticks.append(sim.truth_tick())
+                if len(ticks) >= TRUTH_TICKS:
+                    publish_truth()
             n += 1
             if n >= MAX_CATCH_UP:
                 warn(f"sim stalled for {(now - sim.time_ns) / 1e6:.0f} ms: robots paused, ticks skipped")
@@ -103,5 +113,9 @@ def run(args: argparse.Namespace) -> int:
         server.expire(time.monotonic())
 
     svc.ready(f"sim listening on {host}:{port}")
-    svc.run(turn, server.close)
+    def finish() -> None:
+        publish_truth()  # the last ticks are judged too
+        server.close()
+
+    svc.run(turn, finish)
     return 0

@@ -42,6 +42,18 @@ class _Path:
     moving: np.ndarray  # per sample: whether the path moves between it and the next
     loop: bool
 
+    def __post_init__(self):
+        self.rows = [tuple(float(x) for x in row) for row in self.q]  # the samples as floats, for the scalar fast path
+
+
+def _onto(a, b, q) -> tuple[float, float]:
+    """(u, off): where on segment a-b (0..1) the point nearest to q lies, and how far q is from it (norm over the joints)."""
+    d = [y - x for x, y in zip(a, b)]
+    L2 = sum(x * x for x in d)
+    u = sum((qi - x) * di for qi, x, di in zip(q, a, d)) / L2 if L2 > 0 else 0.0
+    u = 0.0 if u < 0.0 else 1.0 if u > 1.0 else u
+    return u, math.sqrt(sum((x + di * u - qi) ** 2 for x, di, qi in zip(a, d, q)))
+
 
 def _spheres(cell: Cell):
     """Per robot: (model, {link: (centres k x 3 in the link frame, radii k)}) of covering spheres."""
@@ -129,12 +141,21 @@ class Coordinator:
         p = self.paths.get(robot)
         if p is None or len(positions) != p.q.shape[1]:
             return self.progress.get(robot, 0)
-        q = np.asarray(positions, dtype=float)
         last = self.progress[robot]
         k0 = max(last - 1, 0)  # the segment that led to the last progress may still hold it
         n = len(p.q)
         if n == 1:
             return 0
+        # Nearly always one of the two segments at the last progress holds the pose: those first, in scalar
+        # arithmetic (a decision a cycle; numpy's per-call cost is most of the whole scan's), then the rest.
+        qt = tuple(float(x) for x in positions)
+        for j in range(k0, min(k0 + 2, n - 1)):
+            u, off = _onto(p.rows[j], p.rows[j + 1], qt)
+            if off <= MATCH_TOL:
+                k = j + 1 if p.moving[j] and u > 0.5 else j
+                self.progress[robot] = max(min(k, n - 1), last)
+                return self.progress[robot]
+        q = np.asarray(positions, dtype=float)
         A, B = p.q[k0:-1], p.q[k0 + 1:]
         d = B - A
         L2 = np.einsum("ij,ij->i", d, d)

@@ -35,13 +35,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-age", type=non_negative, metavar="S",
                    help="hold on a Closest whose joint stamp is older than this (default: the cell's max_pose_age_s; "
                         "0 turns the check off, for a controller clock not synchronised to this host)")
+    p.add_argument("--aggregate", action="store_true",
+                   help="run the aggregator's step in this process: take the workers' reports, publish each Closest (for the "
+                        "recorder and the views) and decide on it here, one hop and one process fewer per cycle (no separate "
+                        "aggregator may then serve the cell)")
     add_zenoh_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
     from protocol import keys
     from protocol.errors import ProtocolError
-    from protocol.messages import Closest, JointState, decode
+    from protocol.messages import CellJoints, Closest, decode
     from services.common.cell import CellError, load_cell
     from protocol.messages import Resume
     from services.common.cycles import AheadGuard
@@ -98,7 +102,11 @@ def run(args: argparse.Namespace) -> int:
         key, k, now, msg = got
         if msg.robot != k.robot or msg.robot not in override_keys:
             reject("robot", key, f"Closest for robot {msg.robot!r} on the key of {k.robot!r} (cell robots: {', '.join(core.robots)})", now)
-        elif msg.cycle < (ahead.newest(msg.robot) or 0):
+        else:
+            decide(key, msg, now)
+
+    def decide(key, msg, now) -> None:
+        if msg.cycle < (ahead.newest(msg.robot) or 0):
             reject("old", key, f"Closest of {msg.robot} for cycle {msg.cycle} after cycle {ahead.newest(msg.robot)}", now)
         elif (why := ahead.check({msg.robot: msg.cycle}, now)) is not None:
             reject("future", key, why, now)
@@ -129,26 +137,49 @@ def run(args: argparse.Namespace) -> int:
         publish(res)
 
     def on_joints(sample) -> None:
-        if (got := decoded(sample, JointState)) is None:
+        if (got := decoded(sample, CellJoints)) is None:
             return
         key, _, now, msg = got
-        if msg.robot not in override_keys:
-            reject("robot", key, f"JointState for robot {msg.robot!r} (cell robots: {', '.join(core.robots)})", now)
-        else:
-            publish(core.on_joints(msg, now))
+        for js in msg.robots:  # each robot's joints answered, or refused, on its own
+            if js.robot not in override_keys:
+                reject("robot", key, f"JointState for robot {js.robot!r} (cell robots: {', '.join(core.robots)})", now)
+            else:
+                publish(core.on_joints(js, now))
 
     off = core.policy == POLICY_OFF
+    agg = None
+    if args.aggregate:
+        from services.aggregator.core import Aggregator
+        from services.aggregator.main import default_deadline_s, subscribe_reports
+
+        agg = Aggregator(cell, int(default_deadline_s(cell) * 1e9))
+        closest_keys = {r: keys.closest(cell.name, r) for r in core.robots}
+
+        def aggregated(closests) -> None:
+            for c in closests:
+                if not off:  # the override first: the gateway waits for it, the recorder and the views do not
+                    decide(closest_keys[c.robot], c, clock())
+                svc.out.put(closest_keys[c.robot], c)
+
+        subscribe_reports(svc, agg, aggregated, clock)
+        svc.alive(cell.name, service="aggregator")  # this process is the cell's aggregator too
     if off:
-        svc.subscribe(keys.all_joints(cell.name), on_joints)
+        svc.subscribe(keys.joints(cell.name), on_joints)
     else:
-        svc.subscribe(keys.all_closest(cell.name), on_closest)
+        if agg is None:
+            svc.subscribe(keys.all_closest(cell.name), on_closest)
         svc.subscribe(keys.all_resume(cell.name), on_resume)
+    wake = OFF_WAKE_S if off and agg is None else WAKE_S
 
     def turn() -> None:
         # Wake on each sample (no polling delay), and at least every WAKE_S for the deadlines.
-        svc.take(OFF_WAKE_S if off else WAKE_S, BATCH)
+        svc.take(wake, BATCH)
+        if agg is not None:
+            aggregated(agg.tick(clock()))  # the cycles whose reports came too late, published incomplete
         publish(core.tick(clock()))
 
+    if agg is not None:
+        svc.warn(f"decider: aggregating the workers' reports here, deadline {agg.deadline_ns / 1e6:.1f} ms")
     if off:
         svc.ready(f"decider ready: cell {cell.name}, policy off (no avoidance), robots {', '.join(core.robots)}")
     else:

@@ -1,7 +1,7 @@
 """The live Foxglove view as a pure step: a cell's samples in, Foxglove messages out, stamped from the messages.
 
 The same JSON messages as a trace's (services.common.foxglove_view), on the same topics: the Zenoh
-key of each joints, closest, override and obstacle pose (with its message type's JSON schema, so
+key of the cell's joints (one CellJoints a cycle), each closest, override and obstacle pose (with its message type's JSON schema, so
 Foxglove's Plot and State Transitions panels list every field), the bodies' meshes, every whole
 joint cycle's frames, each robot's closest segment coloured by its override, and a foxglove.Log of
 holds, releases and controller state changes.
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from protocol import keys
 from protocol.errors import ProtocolError
-from protocol.messages import Closest, JointState, ObstaclePose, Override, decode
+from protocol.messages import CellJoints, Closest, JointState, ObstaclePose, Override, decode
 from services.common.foxglove_view import (
     FRAME_TRANSFORMS,
     LOG,
@@ -30,7 +30,7 @@ from services.common.foxglove_view import (
 
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
-_FORWARDED = {"joints": JointState, "closest": Closest, "override": Override, "obstacle_pose": ObstaclePose}
+_FORWARDED = {"joints": CellJoints, "closest": Closest, "override": Override, "obstacle_pose": ObstaclePose}
 
 
 @dataclass(frozen=True)
@@ -70,8 +70,9 @@ class Bridge:
                   Topic(self.transforms_topic, FRAME_TRANSFORMS, json.dumps(frame_transforms_schema(), sort_keys=True).encode()),
                   Topic(self.closest_topic, SCENE_UPDATE, scene),
                   Topic(self.log_topic, LOG, json.dumps(log_schema(), sort_keys=True).encode())]
+        topics.append(Topic(keys.joints(name), CellJoints.__name__, mcap_schema(CellJoints)))
         for r in cell.robots:
-            for kind, build in (("joints", keys.joints), ("closest", keys.closest), ("override", keys.override)):
+            for kind, build in (("closest", keys.closest), ("override", keys.override)):
                 cls = _FORWARDED[kind]
                 topics.append(Topic(build(name, r.id), cls.__name__, mcap_schema(cls)))
         for o in cell.obstacles:
@@ -88,7 +89,7 @@ class Bridge:
     def subscriptions(self) -> list[str]:
         """The key expressions to feed ``on_sample`` from."""
         name = self.cell.name
-        return [keys.all_joints(name), keys.all_closest(name), keys.all_overrides(name), keys.all_obstacle_poses(name)]
+        return [keys.joints(name), keys.all_closest(name), keys.all_overrides(name), keys.all_obstacle_poses(name)]
 
     def scene(self, now_ns: int) -> Out:
         """The bodies' meshes, stamped with the newest message seen (``now_ns`` before any): for a client that just subscribed."""
@@ -106,15 +107,20 @@ class Bridge:
         except ProtocolError:
             self.rejected += 1
             return []
-        named = msg.obstacle if k.kind == "obstacle_pose" else msg.robot
-        if key not in self.topics or msg.cell != k.cell or named != (k.obstacle if k.kind == "obstacle_pose" else k.robot):
+        if k.kind == "joints":
+            # forwarded as it came, so whole: a cycle naming a robot the cell does not have is not shown at all
+            named_ok = all(js.robot in self.robots for js in msg.robots)
+        else:
+            named_ok = (msg.obstacle if k.kind == "obstacle_pose" else msg.robot) == (k.obstacle if k.kind == "obstacle_pose" else k.robot)
+        if key not in self.topics or msg.cell != k.cell or not named_ok:
             self.rejected += 1  # a robot or obstacle the cell does not have, or a message on another one's key
             return []
-        stamp = msg.stamp_ns
+        stamp = msg.robots[0].stamp_ns if k.kind == "joints" else msg.stamp_ns  # a cycle's robots share its controller stamp
         self.last_stamp_ns = stamp if self.last_stamp_ns is None else max(self.last_stamp_ns, stamp)
         out = [Out(key, bytes(payload), stamp)]
         if k.kind == "joints":
-            out += self._joints(msg)
+            for js in msg.robots:
+                out += self._joints(js)
         elif k.kind == "closest":
             self.closest[msg.robot] = msg
             out.append(self._segment(msg))

@@ -1,4 +1,4 @@
-"""Pure gateway logic: JPOS replies to JointStates, override checks and deadlines, commands and their ACKs."""
+"""Pure gateway logic: JPOS replies to one CellJoints a cycle, override checks and deadlines, commands and their ACKs."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from dataclasses import dataclass, field, replace
 from protocol import ascii as A
 from protocol import keys
 from protocol.errors import ProtocolError
-from protocol.messages import ControllerCommand, JointState, Override, decode
+from protocol.messages import CellJoints, ControllerCommand, JointState, Override, decode
 from services.common.cell import Cell
 
 # Rejection kinds, for counting and for one stderr line each.
@@ -66,9 +66,9 @@ class Rejection:
 
 @dataclass
 class LineResult:
-    """What one reply line produced: joint states to publish, finished commands, a note, or a fault."""
+    """What one reply line produced: the cycle's joints to publish, finished commands, a note, or a fault."""
 
-    joints: list[JointState] = field(default_factory=list)
+    joints: CellJoints | None = None  # every robot's JointState of the cycle a JPOS reply made
     commands: list[ControllerCommand] = field(default_factory=list)
     note: str | None = None  # worth a (rate-limited) log line; the connection stays
     fault: str | None = None  # the controller broke the protocol: drop the connection
@@ -240,7 +240,7 @@ class Gateway:
                     state=b.state,
                 )
             )
-        return LineResult(joints=out)
+        return LineResult(joints=CellJoints(cell=self.cell, cycle=cycle, robots=tuple(out)))
 
     def _differentiate(self, r: _Robot, stamp_ns: int, q: tuple[float, ...]) -> tuple[float, ...]:
         if r.prev is not None:

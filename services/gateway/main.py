@@ -80,7 +80,7 @@ class Shell:
         self.sel = link.sel
         self.period_ns = period_ns
         self.reply_timeout_s = reply_timeout_s
-        self.joint_keys = {r.id: keys.joints(cell.name, r.id) for r in cell.robots}
+        self.joints_key = keys.joints(cell.name)
         self.command_keys = {r.id: keys.command(cell.name, r.id) for r in cell.robots}
         self.backoff = Backoff()
         self.next_poll = 0
@@ -183,9 +183,9 @@ class Shell:
         """Hand the controller's lines to the core; the protocol fault that ends the connection, if any."""
         for line in lines:
             res = self.core.on_line(line, now)
-            for js in res.joints:
-                self.svc.out.put(self.joint_keys[js.robot], js)
-            if res.joints and self.fresh_link:
+            if res.joints is not None:
+                self.svc.out.put(self.joints_key, res.joints)  # one message a cycle, every robot's joints
+            if res.joints is not None and self.fresh_link:
                 self.fresh_link = False
                 self.backoff.worked()
             self.publish_commands(res.commands)

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.messages import Closest, ControllerCommand, JointState, Override, SimTruth
+from protocol.messages import CellJoints, JointState, Override, SimTruth
 from services.common.cell import Cell, quat_matrix
 from services.common.program import trajectory
 from services.decider.core import TICK_REASONS, explain
@@ -49,7 +49,7 @@ class SafetyCost:
 class RobotStatus:
     state: str = "?"
     override_applied: float | None = None
-    distance: float | None = None
+    distance: float | None = None  # the distance the newest Override decided on
     decided: float | None = None
     hold: bool = False
     holds: int = 0
@@ -73,14 +73,19 @@ class RunLog:
     truth_ticks: list = field(default_factory=list)  # the simulator's tick number of each
     causes: dict = field(default_factory=dict)
     latencies_ns: list = field(default_factory=list)  # per Override: its arrival - the gateway's receipt of its cycle's joints
-    command_latencies_ns: list = field(default_factory=list)  # per command the gateway sent: sent - joints received
     received: dict = field(default_factory=dict)  # cycle -> received_ns of its joints
     cycles: set = field(default_factory=set)
     first_cycle: int | None = None
     last_cycle: int | None = None
+    cpu_percent: dict = field(default_factory=dict)  # process -> its CPU over the run, % of one core (the launcher's reading)
 
     def __post_init__(self):
         self.robots = {r.id: RobotStatus() for r in self.cell.robots}
+
+    def on_cell_joints(self, m: CellJoints) -> None:
+        """A cycle's joints of every robot: each folded as its own JointState."""
+        for js in m.robots:
+            self.on_joints(js)
 
     def on_joints(self, m: JointState) -> None:
         r = self.robots.get(m.robot)
@@ -113,24 +118,14 @@ class RunLog:
         if m.hold and r.cost.run_ns is not None and r.cost.done_ns is None:
             why = explain(m.reason, m.cause, m.hold)
             r.holds_why[why] = r.holds_why.get(why, 0) + 1
-        r.hold, r.decided, r.reason, r.cause = m.hold, m.value, m.reason, m.cause
+        r.hold, r.decided, r.reason, r.cause, r.distance = m.hold, m.value, m.reason, m.cause, m.distance
         r.min_override = min(r.min_override, m.value)
 
-    def on_command(self, m: ControllerCommand) -> None:
-        if m.override_cycle >= 0 and m.latency_ns > 0:
-            self.command_latencies_ns.append(m.latency_ns)
-
-    def on_closest(self, m: Closest) -> None:
-        r = self.robots.get(m.robot)
-        if r is not None:
-            r.distance = m.distance
-
     def on_truth(self, m: SimTruth) -> None:
-        poses = {}
-        for oid, pose in getattr(m, "obstacles", {}).items():
-            poses[oid] = quat_matrix(pose[:3], pose[3:7])
-        self.truth.append((m.stamp_ns, {rid: tuple(q) for rid, q in m.robots.items()}, poses))
-        self.truth_ticks.append(m.tick)
+        for t in m.ticks:
+            poses = {oid: quat_matrix(pose[:3], pose[3:7]) for oid, pose in t.obstacles.items()}
+            self.truth.append((t.stamp_ns, {rid: tuple(q) for rid, q in t.robots.items()}, poses))
+            self.truth_ticks.append(t.tick)
 
     def truth_gaps(self) -> int:
         """Simulator ticks missing between the first and the last received (each would be a tick nobody judged)."""
@@ -175,6 +170,7 @@ class RunLog:
             "cycles": len(self.cycles),
             "latency_ms": {"p50": float(np.percentile(lat, 50)) if len(lat) else None, "p99": float(np.percentile(lat, 99)) if len(lat) else None},
             "truth": {"ticks": len(self.truth_ticks), "gaps": self.truth_gaps(), "computed": computed},
+            "cpu_percent": {k: round(v, 1) for k, v in self.cpu_percent.items()},
             "robots": robots,
         }
 

@@ -75,17 +75,54 @@ class Child:
             except ProcessLookupError:
                 pass
 
+    def cpu_s(self) -> float | None:
+        """CPU seconds (user + system) the process has used so far; None when it is gone or /proc has no answer."""
+        return proc_cpu_s(self.p.pid)
+
     def reap(self, deadline: float) -> None:
         try:
             self.p.wait(max(deadline - time.monotonic(), 0.1))
         except subprocess.TimeoutExpired:
-            os.killpg(self.p.pid, signal.SIGKILL)
-            self.p.wait(5)
+            stacks_then_kill(self.p, self.name, self.log_path)
         self._log.close()
+
+
+def stacks_then_kill(p: subprocess.Popen, name: str, log: Path) -> None:
+    """A child that did not stop when asked: its Python stacks into its log (SIGUSR1, see services.cli), a line on
+    stderr naming it and the log, then SIGKILL."""
+    try:
+        os.kill(p.pid, signal.SIGUSR1)
+        time.sleep(0.5)
+    except ProcessLookupError:
+        pass
+    print(f"{name} did not stop when asked; killed (its stacks at that moment are at the end of {log})", file=sys.stderr, flush=True)
+    try:
+        os.killpg(p.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    p.wait(5)
 
 
 class RunFailed(RuntimeError):
     pass
+
+
+def proc_cpu_s(pid: int) -> float | None:
+    """CPU seconds of a live process from /proc/<pid>/stat (utime + stime), None when unreadable."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def cpu_shares(before: dict, after: dict, seconds: float) -> dict[str, float]:
+    """Per process, its CPU between two readings as a percentage of one core over ``seconds``."""
+    if seconds <= 0:
+        return {}
+    return {name: 100.0 * (after[name] - b) / seconds for name, b in before.items()
+            if b is not None and after.get(name) is not None}
 
 
 def free_port() -> int:
@@ -136,9 +173,9 @@ def _run(cell, args, logdir: Path, out) -> dict:
 
     from protocol import keys
     from protocol.errors import ProtocolError
-    from protocol.messages import Closest, ControllerCommand, JointState, Override, SimTruth, decode
+    from protocol.messages import CellJoints, Override, SimTruth, decode
     from services.common.cellshare import serve
-    from services.common.zenoh_io import Inbox, make_config
+    from services.common.zenoh_io import Inbox, make_config, stop_flag
     from services.launcher.core import RunLog
     from services.launcher.truth import true_min_distances
 
@@ -149,20 +186,18 @@ def _run(cell, args, logdir: Path, out) -> dict:
     except Exception as exc:
         raise RunFailed(f"cannot listen on {args.listen}: {exc} (is another run using it? pick one with --listen)") from None
     children: list[Child] = []
-    stop_requested = []
-    old = {s: signal.signal(s, lambda *_: stop_requested.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}  # put back after (a run inside a test process)
+    stop_requested = stop_flag()
     log = RunLog(cell)
     queryable = serve(session, cell)
     inbox = Inbox(session)
-    J, O, C, T, K = range(5)
-    inbox.subscribe(keys.all_joints(cell.name), J, stamp=True)
+    # Only what the summary and the status line need: every sample taken costs this process CPU beside the loop's.
+    J, O, T = range(3)
+    inbox.subscribe(keys.joints(cell.name), J, stamp=True)
     # the arrival time of an Override here stands for its arrival at the gateway (same host, same clock)
     inbox.subscribe(keys.all_overrides(cell.name), O, stamp=True)
-    inbox.subscribe(keys.all_commands(cell.name), C, stamp=True)
     inbox.subscribe(keys.sim_truth(cell.name), T, stamp=True)
-    inbox.subscribe(keys.all_closest(cell.name), K, stamp=True)
-    types = {J: (JointState, log.on_joints), O: (Override, log.on_override), C: (ControllerCommand, log.on_command),
-             T: (SimTruth, log.on_truth), K: (Closest, log.on_closest)}
+    types = {J: (CellJoints, log.on_cell_joints), O: (Override, log.on_override), T: (SimTruth, log.on_truth)}
     z = ["--connect", args.listen]
     cellfile = str(Path(cell.path))
 
@@ -180,7 +215,7 @@ def _run(cell, args, logdir: Path, out) -> dict:
             for c in pending:
                 if c.failed() is not None:
                     raise RunFailed(f"{c.name} exited with status {c.p.returncode} before it was ready: {_tail(c.output())}")
-            if time.monotonic() > end or stop_requested:
+            if time.monotonic() > end or stop_requested.is_set():
                 raise RunFailed(f"{', '.join(c.name for c in pending)} not ready within {READY_TIMEOUT_S:g} s")
             time.sleep(0.05)
 
@@ -193,8 +228,8 @@ def _run(cell, args, logdir: Path, out) -> dict:
         for (rid, k, n), cpu in zip(shards, cpus):
             pin = [] if cpu is None else ["--cpus", str(cpu)]
             group.append(start(f"worker-{rid}-{shard_name(k, n)}", ["worker", cellfile, "--robot", rid, "--shard", f"{k}/{n}", *pin, *z], "ready"))
-        group.append(start("aggregator", ["aggregator", cellfile, *z], "aggregator ready"))
-        dec = ["decider", cellfile, "--policy", policy if avoidance else POLICY_OFF, *z]
+        # The aggregator's step runs in the decider's process: one hop and one process fewer a cycle.
+        dec = ["decider", cellfile, "--aggregate", "--policy", policy if avoidance else POLICY_OFF, *z]
         if args.law:
             dec += ["--law", args.law]
         group.append(start("decider", dec, "decider ready"))
@@ -205,6 +240,8 @@ def _run(cell, args, logdir: Path, out) -> dict:
         gw = start("gateway", ["gateway", cellfile, "--controller", f"127.0.0.1:{port}", *z], "gateway connected")
         wait_ready([gw])
         t0 = time.monotonic()
+        # CPU of every process over the run (start-up, mostly loading meshes, left out)
+        cpu0 = {**{c.name: c.cpu_s() for c in children}, "run": time.process_time()}
         last_line = 0.0
         interactive = out.isatty()
         while True:
@@ -230,7 +267,7 @@ def _run(cell, args, logdir: Path, out) -> dict:
                 last_line = now
                 line = f"[{now - t0:6.2f} s] {log.status_line()}"
                 print(("\r" + line) if interactive else line, end="" if interactive else "\n", file=out, flush=True)
-            if stop_requested:
+            if stop_requested.is_set():
                 print("\nstopping (interrupted)", file=out, flush=True)
                 break
             if log.finished():
@@ -241,13 +278,23 @@ def _run(cell, args, logdir: Path, out) -> dict:
                 raise RunFailed(f"programs not finished after {args.timeout:g} s (see --timeout); last: {log.status_line()}")
         if interactive:
             print(file=out)
+        cpu1 = {**{c.name: c.cpu_s() for c in children}, "run": time.process_time()}
+        log.cpu_percent = cpu_shares(cpu0, cpu1, time.monotonic() - t0)
     finally:
         deadline = time.monotonic() + STOP_TIMEOUT_S
-        # the controller side first, so nothing moves without its guard, then the rest
-        for c in reversed(children):
-            c.stop()
-        for c in reversed(children):
-            c.reap(deadline)
+        # The controller side first, so nothing moves without its guard (and no cycle starts that the workers,
+        # stopping, would leave incomplete), then the loop, then the recorder, so the trace holds the whole run
+        # (the simulator's last ticks of truth go out as it exits).
+        stages = (("gateway", "sim"), None, ("recorder",))
+        named = {n for s in stages if s for n in s}
+        for stage in stages:
+            group = [c for c in children if (c.name in stage if stage else c.name not in named)]
+            if stage == ("recorder",):
+                deadline = time.monotonic() + STOP_TIMEOUT_S  # its own time: a file killed unfinished has no summary
+            for c in reversed(group):
+                c.stop()
+            for c in reversed(group):
+                c.reap(deadline)
         inbox.close()
         queryable.undeclare()
         session.close()
@@ -272,6 +319,10 @@ def _print_summary(s: dict, out) -> None:
     lat = s["latency_ms"]
     if lat["p50"] is not None:
         print(f"loop latency (joints received -> override sent): p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms", file=out)
+    if s.get("cpu_percent"):
+        cpus = sorted(s["cpu_percent"].items(), key=lambda kv: -kv[1])
+        print(f"CPU over the run, % of one core ({os.cpu_count()} here): " + ", ".join(f"{n} {v:.0f}" for n, v in cpus)
+              + f"; all {sum(v for _, v in cpus):.0f}", file=out)
     for rid, r in s["robots"].items():
         d = "n/a" if r["min_true_distance"] is None else f"{r['min_true_distance']:.4f} m"
         if r["min_self_distance"] is not None:

@@ -143,15 +143,18 @@ class MonitorState:
             self.bad += 1
             self.last_problem = f"{key}: {exc}"
             return self.last_problem
+        if k.kind == "joints":
+            for js in msg.robots:  # every robot's joints of the cycle in one message
+                r = self.robot(js.robot)
+                r.rate.add(now_ns)
+                r.joint_arrivals[js.cycle] = now_ns
+                while len(r.joint_arrivals) > LOOP_HISTORY:
+                    r.joint_arrivals.popitem(last=False)
+                r.view = replace(r.view, cycle=js.cycle, state=js.state, applied=js.override, joints_ns=now_ns)
+            return None
         r = self.robot(k.robot)
         v = r.view
-        if k.kind == "joints":
-            r.rate.add(now_ns)
-            r.joint_arrivals[msg.cycle] = now_ns
-            while len(r.joint_arrivals) > LOOP_HISTORY:
-                r.joint_arrivals.popitem(last=False)
-            r.view = replace(v, cycle=msg.cycle, state=msg.state, applied=msg.override, joints_ns=now_ns)
-        elif k.kind == "closest":
+        if k.kind == "closest":
             r.view = replace(v, distance=msg.distance, link=msg.link, other=msg.other, complete=msg.complete,
                              approach_speed=msg.approach_speed, closest_cycle=msg.cycle, closest_ns=now_ns)
         elif k.kind == "distance":

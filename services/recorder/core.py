@@ -13,7 +13,7 @@ from mcap.writer import CompressionType, Writer
 
 from protocol import keys
 from protocol.errors import ProtocolError
-from protocol.messages import ENCODING, TYPE_OF_KIND, check_version, decode, json_schema
+from protocol.messages import ENCODING, TYPE_OF_KIND, CellJoints, check_version, decode, json_schema
 from services.common.foxglove_view import (
     FRAME_TRANSFORMS,
     SCENE_UPDATE,
@@ -66,7 +66,7 @@ def mcap_schema(cls) -> bytes:
 
 
 # Every sample is checked against its type, but without decode()'s walk for non-finite numbers,
-# which is ~85% of decode's cost (6.7 of 7.5 us a JointState): a recorder keeps bytes, it acts on no value.
+# which is ~85% of decode's cost (6.7 of 7.5 us a JointState); CellJoints' element checks (its __post_init__) run in any decoder: a recorder keeps bytes, it acts on no value.
 _typed = {cls: msgspec.json.Decoder(cls) for cls in set(TYPE_OF_KIND.values())}
 
 
@@ -83,6 +83,11 @@ def _checked(payload: bytes, cls):
     return msg
 
 
+def _stamp(msg) -> int:
+    """A message's publish time: its stamp_ns; a CellJoints's, its robots' (one controller reply's, and it has one at least)."""
+    return msg.robots[0].stamp_ns if type(msg) is CellJoints else msg.stamp_ns
+
+
 @dataclass
 class _Channel:
     id: int
@@ -97,20 +102,25 @@ class TraceWriter:
     Each key gets one channel with the JSON schema of its message type; a sample on a key of no
     known kind, or one that does not decode, goes to a schemaless channel of the same topic
     (metadata ``cellguard: raw``) and is counted. Log time = receive time; publish time = the
-    message's ``stamp_ns`` (else the receive time). Time is always an argument.
+    message's ``stamp_ns`` (a CellJoints's: its robots' controller stamp; else the receive time). Time is always an argument.
 
     :param stream: a binary stream opened for writing (the file stays readable up to the last flush).
     :param flush_interval_ns: longest a received sample may wait in memory before it is on the stream.
     :param viz: ``(d_min, d_max)`` of the cell's policy to add a 3D view of each Closest (see closest_scene), or None.
     :param bodies: the cell, to add its bodies: their meshes once on viz_bodies_topic, their frames every
         joint cycle on viz_transforms_topic (see CellBodies); or None.
+    :param viz_period_ns: the 3D view's period: a robot's closest segment, and the bodies' frames, at most once per
+        period by their messages' stamps (0: every Closest, every whole joint cycle). The messages themselves are all
+        recorded; the view is for eyes, and deriving it every 4 ms cycle cost the recorder about a third of its CPU.
     """
 
     def __init__(self, stream: IO[bytes], *, chunk_size: int = CHUNK_SIZE, flush_interval_ns: int = FLUSH_INTERVAL_NS,
-                 library: str | None = None, viz: tuple[float, float] | None = None, bodies=None):
+                 library: str | None = None, viz: tuple[float, float] | None = None, bodies=None, viz_period_ns: int = 0):
         self._stream = stream
         self.viz = viz  # (d_min, d_max): also write a foxglove.SceneUpdate of each Closest on viz_topic(cell)
-        self.bodies = CellBodies(bodies) if bodies is not None else None
+        self.viz_period_ns = viz_period_ns
+        self._next_scene: dict[str, int] = {}  # robot -> earliest stamp of its next closest scene
+        self.bodies = CellBodies(bodies, period_ns=viz_period_ns) if bodies is not None else None
         self._bodies_written = False
         self._w = Writer(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile=PROFILE, library=library or f"cellguard/{software_version()}")
@@ -152,7 +162,7 @@ class TraceWriter:
         if ch.cls is not None:
             try:
                 msg = _checked(payload, ch.cls)
-                stamp = msg.stamp_ns
+                stamp = _stamp(msg)
             except ProtocolError as exc:
                 problem = f"{key}: {exc}"
                 self.raw["undecodable"] += 1
@@ -167,7 +177,8 @@ class TraceWriter:
             self._add_viz(msg, log_ns)
         if msg is not None and self.bodies is not None:
             if ch.kind == "joints":
-                self._add_frames(msg, log_ns)
+                for js in msg.robots:  # the cycle's frames once its last robot is in
+                    self._add_frames(js, log_ns)
             elif ch.kind == "obstacle_pose":
                 self.bodies.obstacle(msg)
         return problem
@@ -200,6 +211,10 @@ class TraceWriter:
     def _add_viz(self, msg, log_ns: int) -> None:
         if not all(math.isfinite(x) for x in (msg.distance, *msg.point, *msg.other_point)):
             return
+        due = self._next_scene.get(msg.robot)
+        if due is not None and due - self.viz_period_ns <= msg.stamp_ns < due:
+            return
+        self._next_scene[msg.robot] = msg.stamp_ns + self.viz_period_ns
         ch = self._viz_channel(viz_topic(msg.cell), SCENE_UPDATE, scene_update_schema, "derived from closest")
         self._add(ch, log_ns, msg.stamp_ns, closest_scene(msg, *self.viz))
 

@@ -14,6 +14,7 @@ QUEUE = 65536  # samples Zenoh may hold for us: ~20 s of every two_arm topic, so
 BATCH = 2000  # samples taken per turn before the loop looks at liveliness and the flush clock
 IDLE_S = 0.002  # sleep when nothing came; the queue holds what arrives meanwhile
 DRAIN_S = 2.0  # at most this long spent writing what is still queued when asked to stop
+VIZ_HZ = 50.0  # the derived 3D view's rate: smooth to the eye, a fifth of a 250 Hz loop's work
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -26,7 +27,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-viz", action="store_true",
                    help="do not add the 3D view channels: cellguard/<cell>/viz/closest (foxglove.SceneUpdate of each Closest), "
                         "cellguard/<cell>/viz/bodies (the bodies' meshes, once) and cellguard/<cell>/viz/transforms "
-                        "(foxglove.FrameTransforms of every joint cycle)")
+                        "(foxglove.FrameTransforms of the joint cycles)")
+    p.add_argument("--viz-hz", type=_viz_hz, default=VIZ_HZ, metavar="HZ",
+                   help=f"the 3D view channels' rate per robot, at most (default {VIZ_HZ:g}; 0: every Closest and joint cycle). "
+                        "Every message is recorded whatever the rate")
     add_zenoh_arguments(p)
 
 
@@ -37,6 +41,16 @@ def _interval(s: str) -> float:
         raise argparse.ArgumentTypeError(f"expected seconds, got {s!r}") from None
     if not 0.01 <= v <= 1.0:
         raise argparse.ArgumentTypeError(f"must be between 0.01 and 1 s, got {s}")
+    return v
+
+
+def _viz_hz(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected Hz, got {s!r}") from None
+    if not (v == 0 or 1 <= v <= 10000):
+        raise argparse.ArgumentTypeError(f"must be 0 (every cycle) or between 1 and 10000 Hz, got {s}")
     return v
 
 
@@ -83,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     viz = None if args.no_viz else (cell.policy.d_min, cell.policy.d_max)
     try:
         tw = TraceWriter(f, chunk_size=args.chunk_kib * 1024, flush_interval_ns=int(args.flush_interval * 1e9), viz=viz,
-                         bodies=None if args.no_viz else cell)
+                         bodies=None if args.no_viz else cell, viz_period_ns=int(1e9 / args.viz_hz) if args.viz_hz else 0)
         tw.add_provenance(prov, clock())
         tw.add_bodies(clock())
     except OSError as exc:

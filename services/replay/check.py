@@ -117,7 +117,7 @@ def _check_workers(cell, msgs, res: CheckResult) -> None:
     from services.common.engine import Scene
     from services.worker.core import Worker
 
-    joints = {(m.robot, m.cycle): m for _, k, _, m in msgs if k.kind == "joints"}
+    joints = {(js.robot, js.cycle): js for _, k, _, m in msgs if k.kind == "joints" for js in m.robots}
     poses = {(m.obstacle, m.stamp_ns): m for _, k, _, m in msgs if k.kind == "obstacle_pose"}
     scene = Scene(cell)
     workers = {}

@@ -56,7 +56,7 @@ def channel_encoding(message_encoding: str, metadata: dict[str, str] | None = No
 class Selection:
     """Which topics go out: those matching any ``--only`` key expression (all when none), minus the replaced kinds.
 
-    :param only: Zenoh key expressions, e.g. ``cellguard/two_arm/robot/*/joints``; a topic is kept when it intersects one.
+    :param only: Zenoh key expressions, e.g. ``cellguard/two_arm/joints`` or ``cellguard/two_arm/robot/*/closest``; a topic is kept when it intersects one.
     :param drop_kinds: key kinds never republished (from ``parse_replace``).
     """
 

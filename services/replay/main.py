@@ -17,7 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=non_negative, default=1.0, metavar="X",
                    help="time scale: 2 = twice as fast, 0 = as fast as possible (default 1)")
     p.add_argument("--only", action="append", default=[], metavar="KEYEXPR",
-                   help="republish only topics matching this Zenoh key expression (repeatable), e.g. 'cellguard/two_arm/robot/*/joints'")
+                   help="republish only topics matching this Zenoh key expression (repeatable), e.g. 'cellguard/two_arm/robot/*/closest'")
     p.add_argument("--replace", default="", metavar="SERVICES",
                    help="comma-separated services whose outputs are left out so live ones recompute them: "
                         "gateway (joints, commands), worker (distances), aggregator (closest), decider (overrides), sim (truth, obstacle poses)")

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from protocol import keys
 from protocol.errors import ProtocolError
-from protocol.messages import Closest, JointState, Override, Resume, decode
+from protocol.messages import CellJoints, Closest, JointState, Override, Resume, decode
 from services.common.foxglove_view import CELL_FRAME, override_rgb, zone_rgb
 from services.ros2.rmw_zenoh import ros_name
 
@@ -91,7 +91,7 @@ class Ros2Bridge:
 
     def subscriptions(self) -> list[str]:
         name = self.cell.name
-        return [keys.all_joints(name), keys.all_closest(name), keys.all_overrides(name)]
+        return [keys.joints(name), keys.all_closest(name), keys.all_overrides(name)]
 
     # cellguard -> ROS 2 ------------------------------------------------------------------
 
@@ -99,17 +99,17 @@ class Ros2Bridge:
         """The ROS 2 messages a sample makes; one that is not a message of this cell's robots makes none (and counts)."""
         try:
             k = keys.parse(key)
-            cls = {"joints": JointState, "closest": Closest, "override": Override}.get(k.kind)
-            if cls is None or k.cell != self.cell.name or k.robot not in self.joint_names:
+            cls = {"joints": CellJoints, "closest": Closest, "override": Override}.get(k.kind)
+            if cls is None or k.cell != self.cell.name or (k.kind != "joints" and k.robot not in self.joint_names):
                 raise ProtocolError(f"{key}: not a key the bridge shows")
             msg = decode(payload, cls)
-            if msg.cell != k.cell or msg.robot != k.robot:
+            if msg.cell != k.cell or (k.kind != "joints" and msg.robot != k.robot):
                 raise ProtocolError(f"{key}: a message of another robot or cell")
         except ProtocolError:
             self.rejected += 1
             return []
         if k.kind == "joints":
-            return self._joints(msg)
+            return [o for js in msg.robots for o in self._joints(js)]  # each robot's own topics
         if k.kind == "closest":
             return [self._marker(msg)]
         self.override[msg.robot] = msg
@@ -125,9 +125,9 @@ class Ros2Bridge:
     def _joints(self, js: JointState) -> list[Out]:
         import numpy as np
 
-        names = self.joint_names[js.robot]
-        if len(js.positions) != len(names) or len(js.velocities) != len(names):
-            self.rejected += 1  # a JointState that does not fit the robot: nothing a ROS 2 tool could use
+        names = self.joint_names.get(js.robot)
+        if names is None or len(js.positions) != len(names) or len(js.velocities) != len(names):
+            self.rejected += 1  # a JointState of no robot of the cell, or that does not fit it: nothing a ROS 2 tool could use
             return []
         msg = self._JointState(header=self._header(js.stamp_ns, ""), name=names, position=np.array(js.positions, dtype=np.float64),
                                velocity=np.array(js.velocities, dtype=np.float64), effort=np.zeros(0, dtype=np.float64))

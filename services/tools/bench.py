@@ -7,20 +7,21 @@ Parts (``--only`` picks some):
   and the exhaustive python-fcl loop on the same meshes and configurations (every K-th cycle):
   its median, the speed-up, and ``equal`` (every exact per-link answer equals it to 1e-9 m, every
   inexact one is no larger than it).
-- latency: JointState published -> Closest published, a router, one worker per robot and the
+- latency: CellJoints published -> Closest published, a router, one worker per robot and the
   aggregator as real processes, this process publishing the joints along the programs.
 - loop: the whole cell under ``cellguard run`` (every service on this host, recorder on, the
   programs looping) at 100, 250 and 500 Hz: joints received -> override sent at the gateway
   (ControllerCommand.latency_ns) p50, p99, max, the cycles held for load (overrides holding for
   incomplete, stale or late data while the loop ran, and the gateway's own deadline holds), the
   share of inexact reports; ``max_rate_hz``: the highest rate run with none held for load.
-- recorder: N JointState topics at 500 Hz into ``cellguard record``: messages per second, lost.
+- recorder: N publishers of CellJoints at 500 Hz each on the joints key into ``cellguard record``: messages per second, lost.
 - scaling: generated cells of 2, 4, 6 and 8 UR5s in a row, one worker per robot, the latency
   harness at 100 Hz: p99 of a cycle's last Closest and CPU per worker (fraction of one core).
 
 Numbers only, no verdicts: a benchmark prints figures, tests check behaviour. Progress goes to stderr,
 the table (or with --json one JSON object) to stdout. ``--trace FILE.mcap`` prints only the per-hop
-latency of a recorded run (joints -> distance -> closest -> override, from the recorder's receive times).
+latency of a recorded run (joints -> distance -> override, distance -> closest, joints -> override, from the recorder's
+receive times).
 """
 
 from __future__ import annotations
@@ -238,7 +239,7 @@ def closest_latency(cell_path: str, rate: float, seconds: float, tuned: bool = F
     import zenoh
 
     from protocol import keys
-    from protocol.messages import JointState, encode
+    from protocol.messages import CellJoints, JointState, encode
     from services.common.cell import load_cell
     from services.common.program import trajectory
     from services.common.zenoh_io import make_config
@@ -280,7 +281,7 @@ def closest_latency(cell_path: str, rate: float, seconds: float, tuned: bool = F
                 pub_at[c.robot][c.cycle] = s.timestamp.get_time_as_ntp64().as_nanos()
 
         sub = z.declare_subscriber(keys.all_closest(cell.name), on_closest)
-        pubs = {r.id: z.declare_publisher(keys.joints(cell.name, r.id)) for r in cell.robots}
+        pub = z.declare_publisher(keys.joints(cell.name))
         trajs = {r.id: trajectory(r) for r in cell.robots}
         span = max(t.duration for t in trajs.values())
         period = 1.0 / rate
@@ -296,9 +297,9 @@ def closest_latency(cell_path: str, rate: float, seconds: float, tuned: bool = F
                 cpu0 = {rid: (w.cpu_s(), time.perf_counter()) for rid, w in workers.items()}
             stamp = time.time_ns()
             sent[cycle] = stamp
-            for rid, q, qd in joints[cycle]:
-                pubs[rid].put(encode(JointState(cell=cell.name, robot=rid, cycle=cycle, stamp_ns=stamp, received_ns=stamp, positions=q,
-                                                velocities=qd, override=1.0, state="RUN")))
+            pub.put(encode(CellJoints(cell=cell.name, cycle=cycle, robots=tuple(
+                JointState(cell=cell.name, robot=rid, cycle=cycle, stamp_ns=stamp, received_ns=stamp, positions=q, velocities=qd,
+                           override=1.0, state="RUN") for rid, q, qd in joints[cycle]))))
             next_t = t0 + (cycle + 1) * period
             while (d := next_t - time.perf_counter()) > 0:
                 time.sleep(min(d, 0.001))
@@ -360,6 +361,7 @@ def loop_run(cell_path: str, rate: float, seconds: float, tuned: bool = False) -
     summary = json.loads(out.stdout.strip().splitlines()[-1])
     res = trace_figures(str(trace))
     res.update({"rate_hz": rate, "seconds": seconds, "tuned": tuned, "summary_latency_ms": summary.get("latency_ms"),
+                "cpu_percent": summary.get("cpu_percent", {}),
                 "nuisance_holds": sum(r.get("nuisance_holds", 0) for r in summary.get("robots", {}).values())})
     gw = (logs / "gateway.log")
     if gw.exists():
@@ -380,7 +382,7 @@ def trace_figures(path: str) -> dict:
     from services.replay.check import _load
 
     msgs = _load(path)
-    joints = [m for _, k, _, m in msgs if k.kind == "joints"]
+    joints = [js for _, k, _, m in msgs if k.kind == "joints" for js in m.robots]
     if not joints:
         return {"error": "no joints in the trace"}
     last_rx = max(j.received_ns for j in joints)
@@ -416,13 +418,18 @@ def trace_figures(path: str) -> dict:
 
 
 def hops(msgs) -> dict:
-    """Per robot and hop (joints -> distance -> closest -> override, and joints -> override): median and p99 in ms of the
-    recorder's receive times, and how many cycles."""
+    """Per robot and hop (joints -> distance -> override, distance -> closest, and joints -> override): median and p99 in
+    ms of the recorder's receive times, and how many cycles. No closest -> override: with the aggregation in the decider
+    (``cellguard run``) the Override goes out first, before the Closest it was decided on; with a standalone aggregator
+    distance -> override spans both of its hops."""
     seen: dict = defaultdict(dict)
     for t, k, _, m in msgs:
-        if k.kind in ("joints", "distance", "closest", "override"):
+        if k.kind == "joints":
+            for js in m.robots:  # one message a cycle: every robot's joints arrived with it
+                seen[(js.robot, js.cycle)].setdefault("joints", t)
+        elif k.kind in ("distance", "closest", "override"):
             seen[(m.robot, m.cycle)].setdefault(k.kind, t)
-    pairs = [("joints", "distance"), ("distance", "closest"), ("closest", "override"), ("joints", "override")]
+    pairs = [("joints", "distance"), ("distance", "override"), ("distance", "closest"), ("joints", "override")]
     by = defaultdict(list)
     for (robot, _), st in seen.items():
         for a, b in pairs:
@@ -438,20 +445,23 @@ def hops(msgs) -> dict:
 
 
 def recorder_live(topics: int, rate: float, seconds: float) -> dict:
-    """``topics`` JointState topics at ``rate`` Hz each (congestion control BLOCK, so any gap is the recorder's) into a
-    ``cellguard record`` process; published, recorded, lost, messages per second recorded, the recorder's CPU."""
+    """``topics`` publishers on the cell's joints key, each a one-robot CellJoints (a JointState and some 60 bytes) at ``rate``
+    Hz (congestion control BLOCK, so any gap is the recorder's), into a ``cellguard record`` process; published,
+    recorded, lost, messages per second recorded, the recorder's CPU. (One joints key a cell since schema version 4:
+    before, each publisher had its own robot's key.)"""
     import zenoh
 
     from protocol import keys
-    from protocol.messages import JointState, encode
+    from protocol.messages import CellJoints, JointState, encode
     from services.common.zenoh_io import make_config
     from services.common.trace import read_messages
 
     cell = "two_arm"
 
     def joint(robot: str, cycle: int, t: int) -> bytes:
-        return encode(JointState(cell=cell, robot=robot, cycle=cycle, stamp_ns=t, received_ns=t, positions=(0.1 * (cycle % 7),) * 6,
-                                 velocities=(0.2,) * 6, override=1.0, state="RUN"))
+        return encode(CellJoints(cell=cell, cycle=cycle, robots=(
+            JointState(cell=cell, robot=robot, cycle=cycle, stamp_ns=t, received_ns=t, positions=(0.1 * (cycle % 7),) * 6,
+                       velocities=(0.2,) * 6, override=1.0, state="RUN"),)))
 
     folder = Path(tempfile.mkdtemp(prefix="cellguard-bench-rec-"))
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -464,7 +474,7 @@ def recorder_live(topics: int, rate: float, seconds: float) -> dict:
         rec.wait_for("recorder ready")
         session = zenoh.open(make_config(None, [endpoint], [], "peer"))
         robots = [f"r{i}" for i in range(topics)]
-        pubs = {r: session.declare_publisher(keys.joints(cell, r), encoding=zenoh.Encoding("json"),
+        pubs = {r: session.declare_publisher(keys.joints(cell), encoding=zenoh.Encoding("json"),
                                              congestion_control=zenoh.CongestionControl.BLOCK) for r in robots}
         time.sleep(1.0)
         period = 1.0 / rate
@@ -582,7 +592,7 @@ def measure(args) -> dict:
             result["max_rate_hz"] = lo
     if "recorder" in parts:
         topics = 8 if quick else 64
-        log(f"recorder: {topics} topics x 500 Hz ...")
+        log(f"recorder: {topics} publishers x 500 Hz ...")
         result["recorder"] = recorder_live(topics, 500.0, 3.0 if quick else 5.0)
     if "scaling" in parts:
         log("scaling: generated cells, one worker per robot, 100 Hz ...")
@@ -631,9 +641,14 @@ def table(r: dict) -> str:
                          f"{x.get('nuisance_holds', 0):>9d} {share:>8s} {x['cycles']:>7d}")
         lines.append(f"  highest rate run with no cycle held for load: {r.get('max_rate_hz') or 'none'} Hz "
                      "(nuisance: holds for late data that began with nothing within d_max)")
+        for hz, x in sorted(r["loop"].items(), key=lambda kv: float(kv[0])):
+            if x.get("cpu_percent"):
+                cpus = sorted(x["cpu_percent"].items(), key=lambda kv: -kv[1])
+                lines.append(f"  CPU at {hz} Hz, % of one core: " + ", ".join(f"{n} {v:.0f}" for n, v in cpus)
+                             + f"; all {sum(v for _, v in cpus):.0f} of {100 * (os.cpu_count() or 1)}")
     if "recorder" in r:
         x = r["recorder"]
-        lines.append(f"recorder: {x['topics']} topics x {x['rate_hz']:g} Hz: {x['msgs_per_s']:,.0f} msg/s recorded, {x['lost']} lost "
+        lines.append(f"recorder: {x['topics']} publishers x {x['rate_hz']:g} Hz: {x['msgs_per_s']:,.0f} msg/s recorded, {x['lost']} lost "
                      f"of {x['published']}, recorder CPU {100 * x['cpu']:.0f} %")
     if "scaling" in r:
         lines.append("scaling, generated rows of UR5s, one worker per robot, 100 Hz: joints -> the cycle's last Closest")

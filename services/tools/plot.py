@@ -16,7 +16,7 @@ def series(path: str) -> dict:
     """{robot: {"closest": [(t, distance)], "override": [(t, value, d_max, d_min, hold)], "applied": [(t, override)]}} from a trace."""
     from protocol import keys
     from protocol.errors import ProtocolError
-    from protocol.messages import Closest, JointState, Override, decode
+    from protocol.messages import CellJoints, Closest, Override, decode
     from services.common.trace import read_messages
 
     from services.launcher.core import SafetyCost
@@ -44,9 +44,9 @@ def series(path: str) -> dict:
                 m = decode(data, Override)
                 out[m.robot]["override"].append((m.stamp_ns, m.value, m.d_max, m.d_min, m.hold))
             elif k.kind == "joints":
-                m = decode(data, JointState)
-                out[m.robot]["applied"].append((m.stamp_ns, m.override))
-                joints[m.robot].append((m.stamp_ns, m.state, m.override))
+                for m in decode(data, CellJoints).robots:
+                    out[m.robot]["applied"].append((m.stamp_ns, m.override))
+                    joints[m.robot].append((m.stamp_ns, m.state, m.override))
         except ProtocolError:
             continue
     for rid, js in joints.items():

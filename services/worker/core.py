@@ -264,8 +264,8 @@ class Worker:
 
     def _velocity(self, js: JointState, link: str, point) -> tuple[float, float, float]:
         """A point fixed to ``link`` of robot ``js.robot``, moving with the velocities of the joints just measured with."""
-        poses = self.scene.robot_poses(js.robot)  # FK at js.positions, done by the query
-        v = self.scene.models[js.robot].point_velocity(js.positions, js.velocities, link, point, (poses, None))
+        frames = self.scene.robot_frames(js.robot)  # FK at js.positions, done by the query, with the joint axes
+        v = self.scene.models[js.robot].point_velocity(js.positions, js.velocities, link, point, frames)
         return (float(v[0]), float(v[1]), float(v[2]))
 
     def _other_velocity(self, used: dict[str, JointState], other: str, point) -> tuple[float, float, float]:

@@ -8,7 +8,7 @@ from collections import deque
 
 from protocol import keys
 from protocol.errors import ProtocolError
-from protocol.messages import JointState, ObstaclePose, decode
+from protocol.messages import CellJoints, ObstaclePose, decode
 from services.common.cell import CellError
 from services.common.service import Service
 from services.common.zenoh_io import add_zenoh_arguments, instance_id
@@ -54,21 +54,24 @@ def run(args) -> int:
             return svc.refuse("key", where, str(exc))
         try:
             if tag == JOINTS:
-                msg = decode(sample.payload.to_bytes(), JointState)
-                if msg.robot != k.robot:
-                    return svc.refuse("key", where, f"joints of {msg.robot!r} on the key of {k.robot!r}")
-                why = worker.on_joints(msg, time.monotonic_ns())
-            else:
-                msg = decode(sample.payload.to_bytes(), ObstaclePose)
-                if msg.obstacle != k.obstacle:
-                    return svc.refuse("key", where, f"pose of {msg.obstacle!r} on the key of {k.obstacle!r}")
-                why = worker.on_obstacle(msg, time.time_ns())
+                # every robot's joints of a cycle in one sample: each robot's taken, or refused, on its own
+                msg = decode(sample.payload.to_bytes(), CellJoints)
+                now = time.monotonic_ns()
+                for js in msg.robots:
+                    why = worker.on_joints(js, now)
+                    if why:
+                        svc.refuse(worker.state.last_refusal, where, why)
+                return
+            msg = decode(sample.payload.to_bytes(), ObstaclePose)
+            if msg.obstacle != k.obstacle:
+                return svc.refuse("key", where, f"pose of {msg.obstacle!r} on the key of {k.obstacle!r}")
+            why = worker.on_obstacle(msg, time.time_ns())
         except ProtocolError as exc:
             return svc.refuse("malformed", where, str(exc))
         if why:
             svc.refuse(worker.state.last_refusal, where, why)
 
-    svc.subscribe(keys.all_joints(cell.name), lambda s: take(JOINTS, s))
+    svc.subscribe(keys.joints(cell.name), lambda s: take(JOINTS, s))
     svc.subscribe(keys.all_obstacle_poses(cell.name), lambda s: take(POSE, s))
     svc.alive(cell.name, f"{args.robot}-{worker.shard}-{instance_id()}")
     key = keys.distance(cell.name, args.robot, worker.shard)
