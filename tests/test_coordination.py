@@ -75,18 +75,21 @@ def test_a_path_blocked_by_a_static_obstacle_holds_at_d_min_and_says_so(tmp_path
     post = "  - {id: post, shape: cylinder, size: [0.05, 0.8], pose: {xyz: [0.98, -0.7, 0.4]}, dynamic: false}\n"
     cell = two_arm_variant(tmp_path, "blocked", extra=post)
     c = load_cell(cell)
-    s, _ = run(cell, "--duration", "12", record=tmp_path / "t.mcap", timeout=400)
+    s, _ = run(cell, "--duration", "18", record=tmp_path / "t.mcap", timeout=400)
     r = s["robots"]["ur10"]
     assert not r["finished"] and r["waiting"] == "blocked by obstacle:post", r
     assert r["min_true_distance"] >= c.policy.d_min - TOL
     end = last_joints_ns(tmp_path / "t.mcap")  # the shutdown's overrides, with no data coming any more, are not judged here
     held = [o for o in overrides(tmp_path / "t.mcap", "ur10") if o["stamp_ns"] <= end]
     exact = exact_cycles(tmp_path / "t.mcap", "ur10")
-    # The hold at d_min on an exact distance. Before it, on a loaded machine, a hold may come and go on the late-data
-    # motion bound, or on a query's proven lower bound (its budget ran out) that an exact answer then shows clear of
-    # d_min by the hysteresis: both are below the true distance, so they hold early, never late.
-    first = next(k for k, o in enumerate(held)
-                 if o["hold"] and o["reason"] == "hold" and o["cause"] == "obstacle:post" and o["cycle"] in exact)
+    # The hold at d_min: an exact distance within the hysteresis of d_min, from where only a distance that grows
+    # releases it. Before it, on a loaded machine, a hold may come and go on the late-data motion bound, or on a
+    # query's proven lower bound (its budget ran out): both are below the true distance, so they hold early, never
+    # late, and such a hold stays on (reason "hold", on exact distances far above d_min) while the robot brakes, to
+    # be released when it stands still, clear of d_min by the hysteresis.
+    band = c.policy.d_min + c.policy.hysteresis
+    first = next(k for k, o in enumerate(held) if o["hold"] and o["reason"] == "hold" and o["cause"] == "obstacle:post"
+                 and o["cycle"] in exact and o["distance"] <= band)
     after = held[first:]
     # held for good from there: no release, no creeping closer
     assert all(o["hold"] for o in after), [(o["reason"], o["cycle"]) for o in after if not o["hold"]][:5] + \
