@@ -317,6 +317,38 @@ def test_the_decider_acts_on_a_bound_as_on_a_distance(two_arm):
             assert got[1].value < 1.0 and got[1].reason == "warning"
 
 
+def test_a_hold_begun_on_a_bound_ends_with_the_next_distance_above_d_min(two_arm):
+    """Two robots a few cm apart, each held once on a cut query's bound below d_min: the next exact distances (2.5 cm,
+    inside the hysteresis) release both, low and never faster than before; a HOLD begun on an exact distance at
+    d_min stays latched there. (Latched on the bounds, the two waited for each other for good: seen in a loaded
+    closed loop, both held 100 s at 2.5 cm.)"""
+    p = two_arm.policy
+    inside = p.d_min + p.hysteresis / 4  # above d_min, within its hysteresis
+    for exact, released in ((False, True), (True, False)):
+        dec = Decider(two_arm, start_ns=10**12)
+        before = {}
+        for rid, other in (("ur5", "ur10:tool"), ("ur10", "ur5:tool")):
+            def c(d, cycle, ex=True):
+                msg = _closest(two_arm, d, cycle, exact=ex, gap=0.0 if ex else 0.03, speed=0.01)
+                return msgspec.structs.replace(msg, robot=rid, other=other)
+            dec.on_closest(c(0.06, 0), 10**12 + 3 * MS)
+            (w,) = dec.on_closest(c(0.05, 1), 10**12 + 13 * MS)
+            before[rid] = w.value
+            (h,) = dec.on_closest(c(p.d_min - 0.002 if exact else 0.0, 2, exact), 10**12 + 23 * MS)
+            assert h.hold and h.reason == "hold" and h.value == 0.0
+        for rid, other in (("ur5", "ur10:tool"), ("ur10", "ur5:tool")):
+            outs = []
+            for k in range(3, 8):  # standing: not approaching, the exact distance inside the hysteresis
+                msg = msgspec.structs.replace(_closest(two_arm, inside, k, speed=0.0), robot=rid, other=other)
+                outs += dec.on_closest(msg, 10**12 + (3 + 10 * k) * MS)
+                assert outs[-1].hold != released, (exact, rid, k, outs[-1])
+            o = outs[0]
+            if released:  # at once, at no more than the restart value or what it ran at before the hold
+                assert 0.0 < o.value <= min(before[rid], 0.1) + 1e-12 and o.reason == "receding", o
+            else:
+                assert o.reason == "hold" and o.cause == other
+
+
 def test_the_panel_cell_cut_is_a_bound_too():
     cell = load_cell(PANEL)
     scene = Scene(cell)

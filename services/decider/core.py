@@ -185,7 +185,8 @@ class Decider:
     otherwise (receding, or clear of the zone) it recovers by recovery (^(dt/t_ref)) up to 1.
     A latched HOLD is released, to restart_value, when d > d_min + hysteresis and not approaching
     (if policy.auto_resume; else only by resume()). Incomplete, stale or missing input -> HOLD
-    ("incomplete" / "stale" / "deadline"), released by the next good input with d > d_min.
+    ("incomplete" / "stale" / "deadline"), released by the next good input with d > d_min. So is a HOLD
+    begun on a proven lower bound (``exact`` false: the query's budget ran out); an exact d <= d_min latches.
 
     Determinism: no clock, no randomness; robots are kept in cell order and every float comes from the
     same operations on the same inputs, so the same sequence of calls gives bit-identical Overrides.
@@ -350,7 +351,7 @@ class Decider:
 
         if r.hold_kind is not None:
             r.warning_ratio = None
-            if below:
+            if below and msg.exact:
                 r.hold_kind = "distance"
             else:
                 clear_of_min = d > d_min + self.spec.hysteresis and s_clear
@@ -375,7 +376,14 @@ class Decider:
             return [self._emit(r, "hold", now_ns)]
 
         if below:
-            r.hold_kind = "distance"
+            # On an exact distance the HOLD is latched (released clear of d_min by the hysteresis, not approaching).
+            # On a proven lower bound (a query cut by its budget) the true distance may be far above d_min: the HOLD
+            # ends as one for bad data does, on the next input above d_min, restarting low. Latched on a bound, two
+            # robots held a few cm apart, inside each other's hysteresis, would wait for each other for good.
+            if msg.exact:
+                r.hold_kind = "distance"
+            else:
+                r.hold_kind, r.before_fault = "fault", r.value
             r.value = 0.0
             r.warning_ratio = None
             return [self._emit(r, "hold", now_ns)]
