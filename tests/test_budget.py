@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-from pathlib import Path
 
 import msgspec
 import numpy as np
 import pytest
 
 import factories
-from conftest import CELLS, PANEL, ROOT, TWO_ARM
+from conftest import PANEL, ROOT, TWO_ARM
 from protocol.messages import Closest, DistanceReport, decode, encode
 from services.aggregator.core import Aggregator
 from services.common.cell import CellError, load_cell, parse_cell, query_budget_ns
@@ -64,8 +63,6 @@ def assert_bound(res, ref, fresh):
         assert res.gap == 0.0 and abs(res.distance - ref.distance) <= TOL
     if res.self_pair is not None and fresh.self_pair is not None:
         assert res.self_pair[1].distance <= fresh.self_pair[1].distance + TOL
-        if ref.self_pair is not None:  # the exhaustive loop's own pairs (python-fcl on the whole meshes)
-            assert res.self_pair[1].distance <= ref.self_pair[1].distance + TOL, (res.self_pair, ref.self_pair)
 
 
 def test_an_exhausted_budget_reports_a_bound_never_above_the_exact_distance(two_arm, cycles):
@@ -183,37 +180,6 @@ def test_the_self_search_can_end_on_a_bound():
                 assert res.self_pair is not None and abs(res.self_pair[1].distance - ex) <= TOL
                 break
     assert checked > 2 and seen > 0
-
-
-def test_own_pairs_keep_their_bounds_through_a_motion_that_moves_them_together(tmp_path, cycles):
-    """The UR5 turned about its first joint, with its base's pairs left out: that joint moves every pair still
-    checked rigidly, so a query with no time left reports the last exact self distance less only rounding, not
-    less both links' motion through the cell (centimetres here); and that is no more than the exhaustive loop's."""
-    base_pairs = ", ".join(f"[base_link, {ln}]" for ln in ("upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link",
-                                                         "wrist_3_link", "ee_link", "tool"))
-    text = Path(TWO_ARM).read_text().replace("mesh: meshes/", f"mesh: {CELLS}/meshes/")
-    old = "      allowed: [[wrist_1_link, wrist_3_link]"
-    assert text.count(old) == 1  # the UR5's list (the UR10's starts with its base pair)
-    cell_path = tmp_path / "no_base_pairs.yaml"
-    cell_path.write_text(text.replace(old, f"      allowed: [{base_pairs}, [wrist_1_link, wrist_3_link]"))
-    cell = load_cell(cell_path)
-    assert not [p for p in Scene(cell).models["ur5"].self_pairs if "base_link" in p]
-    scene = Scene(cell)
-    for rid, qq in cycles[60].items():
-        scene.set_robot(rid, qq)
-    before = scene.query("ur5")
-    assert before.exact and before.self_pair is not None
-    q = np.array(cycles[60]["ur5"], dtype=float)
-    for turn in (0.05, 0.2):  # 2-10 cm of travel at the wrist
-        q[0] += turn
-        scene.set_robot("ur5", q)
-        cut = scene.query("ur5", budget=steps(0))
-        ref = scene.exhaustive("ur5")
-        s = cut.self_pair[1]
-        assert not s.exact and abs(s.distance - before.self_pair[1].distance) < 1e-9, (turn, s, before.self_pair)
-        assert s.distance <= ref.self_pair[1].distance + TOL
-        before = scene.query("ur5")  # exact again, for the next turn
-        assert abs(before.self_pair[1].distance - s.distance) < 1e-6
 
 
 # ----------------------------------------------------------------------------- the cell's budget

@@ -13,9 +13,7 @@ budget (an untested containment can only be bound by 0); the self search runs fi
 SELF_SHARE of it, so a world search that takes all the time still leaves the own pairs some. What a
 query proved is kept for the next one as usual, exact values included as bounds, and every whole pair
 of a link keeps at least the link's minimum (or its bound) as its own, so a cut query costs the next
-one nothing and a link the budget does not reach reports its last minimum less the motion since. For the
-robot's own pairs that motion is the one of each body in the other's frame (a rigid motion of both changes
-nothing), so a turn of the arm's first joints does not wear their bounds down.
+one nothing and a link the budget does not reach reports its last minimum less the motion since.
 
 Poses come from RobotModel.poses, the one definition of every body's frame (meshes in their
 body frames, the tool at flange @ tool.pose); unchanged joint values (bit-identical) keep their poses.
@@ -129,7 +127,6 @@ class Scene:
         self._part_src = np.array([self._index[b.src.name] for b in self._all])
         self._part_c = np.array([b.center for b in self._all])
         self._part_r = np.array([b.radius for b in self._all])
-        self._src_slot = [b.src.slot for b in self._all]  # by slot: its whole body's slot
         self._memory: dict[tuple, Memory] = {}  # query key -> what its last search left
         self._geo: dict[tuple, tuple] = {}
         # Per query shape (own bodies, other bodies): index arrays and lists, built once (see _pairing).
@@ -303,8 +300,7 @@ class Scene:
 
     def _self_search(self, ckey, rid: str, own: list[Body], mask, stats: dict, budget: Budget | None):
         """The closest pair of the robot's own links within the self horizon: (link, PairResult) or None."""
-        sp = self._search(ckey + ("self",), own, self.own(rid), mask, stats, per_link=False, limit=self.self_horizon,
-                          budget=budget, relative=True)
+        sp = self._search(ckey + ("self",), own, self.own(rid), mask, stats, per_link=False, limit=self.self_horizon, budget=budget)
         k = min((i for i, x in enumerate(sp) if x is not None), key=lambda i: (sp[i].distance, not sp[i].exact), default=None)
         if k is None:
             return None
@@ -341,28 +337,17 @@ class Scene:
         return mask if mask.any() else None
 
     def _search(self, ckey, own: list[Body], others: list[Body], mask, stats: dict, per_link: bool,
-                limit: float = math.inf, budget: Budget | None = None, relative: bool = False) -> list:
+                limit: float = math.inf, budget: Budget | None = None) -> list:
         """Per body of ``own``, its closest pair among ``others`` (where ``mask`` allows): a PairResult each when
         ``per_link``, else only what is closer than ``limit`` and beats the best found so far (None elsewhere).
-        With a ``budget`` that runs out, a body not settled gets a lower bound marked inexact (see query).
-
-        ``relative`` (the robot's own pairs): the bounds carried from the last query drop by how far the other
-        body moved in the own body's frame (_relative_motion), not by both bodies' motion in the cell: the joints
-        above both move a pair rigidly, which changes nothing between them."""
+        With a ``budget`` that runs out, a body not settled gets a lower bound marked inexact (see query)."""
         mem = self._memory.get(ckey)
         pg = self._pairing(own, others)
         okey = pg.okey
-        by_row = None
         if mem is not None and mem.others == okey:
             mv, move = self._motion_since(mem.R, mem.t)  # move: per slot, for the pair-by-pair lookups
-            if relative:
-                rel = self._relative_motion(mem.R, mem.t, pg.ia)
-                da, db = rel[np.arange(len(own)), pg.own_slots], rel[:, pg.other_slots]
-                init = mem.rows - da[:, None] - db
-                by_row = {a.slot: m for a, m in zip(own, rel.tolist())}
-            else:
-                da, db = mv[pg.own_slots], mv[pg.other_slots]
-                init = mem.rows - da[:, None] - db[None, :]
+            da, db = mv[pg.own_slots], mv[pg.other_slots]
+            init = mem.rows - da[:, None] - db[None, :]
             if max(da.max(), db.max()) > MOTION_REFRESH:
                 np.maximum(init, self._bounds0(own, others), out=init)
             last = mem.learned
@@ -372,7 +357,7 @@ class Scene:
         if mask is not None:
             init[~mask] = math.inf  # pairs that are not checked never come up
         rows = init.tolist()
-        search = PairSearch(self._exact, last, move, stats, budget, by_row, self._src_slot)
+        search = PairSearch(self._exact, last, move, stats, budget)
         inside = self._containment(own, others, mask, last.outside, search.learned.outside, move, stats, budget, pg)
         out: list = [None] * len(own)
         best = limit
@@ -526,24 +511,6 @@ class Scene:
         v = np.einsum("kij,kj->ki", dR[src], self._part_c)
         v += dt[src]
         d = s[src] * self._part_r + np.sqrt(np.einsum("ki,ki->k", v, v))
-        return d * (1.0 + 1e-9) + 1e-12
-
-    def _relative_motion(self, R0: np.ndarray, t0: np.ndarray, ia) -> np.ndarray:
-        """Per own body (its row in ``ia`` of the pose arrays) and slot: how far any point of the slot's part can have
-        moved in that body's frame since the whole bodies had poses (R0, t0). A pair's distance changes by at most
-        this: it is the same in any frame, and in the own body's the own body stands still. As _motion, on each whole
-        body's pose relative to the own body's (Q = Ra^T Rb, p = Ra^T (tb - ta)), then and now."""
-        R1, t1 = self._Rs, self._ts
-        A1, A0 = R1[ia], R0[ia]
-        dQ = np.einsum("kji,bjl->kbil", A1, R1) - np.einsum("kji,bjl->kbil", A0, R0)
-        dp = np.einsum("kji,kbj->kbi", A1, t1[None, :, :] - t1[ia][:, None, :])
-        dp -= np.einsum("kji,kbj->kbi", A0, t0[None, :, :] - t0[ia][:, None, :])
-        F = np.sqrt(np.einsum("kbij,kbij->kb", dQ, dQ))
-        s = np.minimum(F, F * _INV_SQRT2 + 1e-9)
-        src = self._part_src
-        v = np.einsum("ksij,sj->ksi", dQ[:, src], self._part_c)
-        v += dp[:, src]
-        d = s[:, src] * self._part_r + np.sqrt(np.einsum("ksi,ksi->ks", v, v))
         return d * (1.0 + 1e-9) + 1e-12
 
     def _bounds0(self, own: list[Body], others: list[Body]) -> np.ndarray:

@@ -193,14 +193,10 @@ def _never() -> bool:
 class PairSearch:
     """One query's search over the pairs of one key's links, from what the last query of the key learned
     (``last``, its bounds less ``move``, how far each slot can have moved since; ``move`` None on a cold start).
-    ``learned`` collects what this one proves; ``stats`` counts its steps. ``by_row`` (with ``src_of``, each slot's
-    whole body's slot): per own whole body's slot, how far each slot moved in that body's frame, which replaces
-    ``move`` for the pairs of that body (``move`` still carries the containment bounds)."""
+    ``learned`` collects what this one proves; ``stats`` counts its steps."""
 
-    def __init__(self, cache: ExactCache, last: Learned, move: list | None, stats: dict, budget: Budget | None,
-                 by_row: dict | None = None, src_of: list | None = None):
+    def __init__(self, cache: ExactCache, last: Learned, move: list | None, stats: dict, budget: Budget | None):
         self.cache, self.last, self.move, self.stats, self.budget = cache, last, move, stats, budget
-        self.world, self.by_row, self.src_of = move, by_row, src_of
         self.learned = Learned()
 
     def link_min(self, link: Body, others: list[Body], row: list, limit: float = math.inf) -> PairResult | None:
@@ -208,8 +204,6 @@ class PairSearch:
         whole-pair bound; then every whole pair's bound in ``row`` rises to what was found (each pair of the link is at
         least its minimum, or its proven bound, or with nothing found the limit), so the next query starts from this
         one's answer less the motion since."""
-        if self.by_row is not None:
-            self.move = self.by_row[link.slot]
         r = _SEARCH
         if self.budget is not None and self.budget.spent:  # known spent (no look at the clock: the search looks first thing)
             r = self._bound_only(link, others, row, limit)
@@ -225,8 +219,8 @@ class PairSearch:
 
     def finish(self) -> Learned:
         """What this query learned, with what the last one proved and this one did not get to when it was cut short."""
-        if self.budget is not None and self.budget.spent and self.world is not None:
-            carry_over(self.last, self.learned, self.world, self.by_row, self.src_of)
+        if self.budget is not None and self.budget.spent and self.move is not None:
+            carry_over(self.last, self.learned, self.move)
         return self.learned
 
     def _bound_only(self, link: Body, others: list[Body], row: list, limit: float):
@@ -428,29 +422,22 @@ class PairSearch:
         return PairResult(d, b.name, tuple(map(float, p)), tuple(map(float, q)))
 
 
-def carry_over(last: Learned, learned: Learned, move: list, by_row: dict | None = None, src_of: list | None = None) -> None:
+def carry_over(last: Learned, learned: Learned, move: list) -> None:
     """A query cut short keeps what the one before proved and it did not get to: every pair bound (and outside
     bound of a containment test) less the motion since, every split plan and touching pair, where it learned none
-    of its own; so work done in a cycle is never lost, and cut queries converge over the next cycles. With
-    ``by_row`` (see PairSearch) a pair's motion is the one in its own body's frame; containment keeps ``move``."""
-    for key, c in last.bounds.items():
-        if key not in learned.bounds:
-            m = move if by_row is None else by_row[src_of[key[0]]]
-            c -= m[key[0]] + m[key[1]]
-            if c > 0.0:
-                learned.bounds[key] = c
-    for key, c in last.outside.items():
-        if key not in learned.outside:
-            c -= move[key[0]] + move[key[1]]
-            if c > 0.0:
-                learned.outside[key] = c
+    of its own; so work done in a cycle is never lost, and cut queries converge over the next cycles."""
+    for old, new in ((last.bounds, learned.bounds), (last.outside, learned.outside)):
+        for key, c in old.items():
+            if key not in new:
+                c -= move[key[0]] + move[key[1]]
+                if c > 0.0:
+                    new[key] = c
     for old, new in ((last.plans, learned.plans), (last.touching, learned.touching)):
         for key, v in old.items():
             new.setdefault(key, v)
     for key, (u, o) in last.uppers.items():  # upper bounds grow by the motion
         if key not in learned.uppers:
-            m = move if by_row is None else by_row[key]
-            learned.uppers[key] = (u + m[key] + m[o], o)
+            learned.uppers[key] = (u + move[key] + move[o], o)
 
 
 def upper_bound(link: Body, other: Body) -> float:
