@@ -302,9 +302,15 @@ def test_a_hold_begun_on_a_bound_ends_with_the_next_distance_above_d_min(two_arm
             before[rid] = w.value
             (h,) = dec.on_closest(c(p.d_min - 0.002 if exact else 0.0, 2, exact), 10**12 + 23 * MS)
             assert h.hold and h.reason == "hold" and h.value == 0.0
+            if not exact:  # more bounds below d_min keep it held, whatever they say of the approach
+                for k, speed in ((3, 0.0), (4, -0.01)):
+                    msg = msgspec.structs.replace(_closest(two_arm, p.d_min - 0.001, k, exact=False, gap=0.03, speed=speed),
+                                                  robot=rid, other=other)
+                    (h,) = dec.on_closest(msg, 10**12 + (3 + 10 * k) * MS)
+                    assert h.hold and h.value == 0.0, h
         for rid, other in (("ur5", "ur10:tool"), ("ur10", "ur5:tool")):
             outs = []
-            for k in range(3, 8):  # standing: not approaching, the exact distance inside the hysteresis
+            for k in range(5, 10):  # standing: not approaching, the exact distance inside the hysteresis
                 msg = msgspec.structs.replace(_closest(two_arm, inside, k, speed=0.0), robot=rid, other=other)
                 outs += dec.on_closest(msg, 10**12 + (3 + 10 * k) * MS)
                 assert outs[-1].hold != released, (exact, rid, k, outs[-1])

@@ -75,7 +75,7 @@ def test_a_path_blocked_by_a_static_obstacle_holds_at_d_min_and_says_so(tmp_path
     post = "  - {id: post, shape: cylinder, size: [0.05, 0.8], pose: {xyz: [0.98, -0.7, 0.4]}, dynamic: false}\n"
     cell = two_arm_variant(tmp_path, "blocked", extra=post)
     c = load_cell(cell)
-    s, _ = run(cell, "--duration", "18", record=tmp_path / "t.mcap", timeout=400)
+    s, _ = run(cell, "--duration", "24", record=tmp_path / "t.mcap", timeout=400)
     r = s["robots"]["ur10"]
     assert not r["finished"] and r["waiting"] == "blocked by obstacle:post", r
     assert r["min_true_distance"] >= c.policy.d_min - TOL

@@ -351,8 +351,9 @@ class Decider:
 
         if r.hold_kind is not None:
             r.warning_ratio = None
-            if below and msg.exact:
-                r.hold_kind = "distance"
+            if below:
+                if msg.exact:  # a bound below d_min keeps the kind of HOLD standing; an exact distance latches it
+                    r.hold_kind = "distance"
             else:
                 clear_of_min = d > d_min + self.spec.hysteresis and s_clear
                 if r.hold_kind == "distance":
