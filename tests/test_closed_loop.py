@@ -71,7 +71,7 @@ def test_a_robot_folding_into_itself_is_held_before_contact(tmp_path):
     """A UR10's torch folds into its own upper arm: contact without avoidance, held short of it with."""
     s, _ = run(FOLD, "--no-avoidance")
     assert s["robots"]["ur10"]["min_self_distance"] == 0.0 and s["robots"]["ur10"]["finished"]
-    s, _ = run(FOLD, "--duration", "6", record=tmp_path / "t.mcap")
+    s, _ = run(FOLD, "--duration", "12", record=tmp_path / "t.mcap")
     r = s["robots"]["ur10"]
     assert not r["finished"] and r["holds"] >= 1 and r["min_self_distance"] > 0.0, r
     assert r["waiting"] == "blocked by ur10:tool" or r["waiting"] == "blocked by ur10:upper_arm_link", r
