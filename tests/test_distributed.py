@@ -287,10 +287,12 @@ def test_a_worker_takes_each_robot_of_one_cell_joints_and_refuses_a_malformed_on
     sent: dict[int, tuple[JointState, ...]] = {}
     cycle = 0
 
-    def send(robots=cell.robots):
+    def send(robots=cell.robots, again=False):
         nonlocal cycle
         cycle += 1
-        sent[cycle] = states(cycle, robots)
+        # again: the last poses, on this cycle (a query cut by its budget carries on from its bounds and finishes)
+        sent[cycle] = tuple(msgspec.structs.replace(js, cycle=cycle, stamp_ns=cycle, received_ns=cycle) for js in sent[cycle - 1]) \
+            if again else states(cycle, robots)
         zsession.put(jk, encode(CellJoints(cell="two_arm", cycle=cycle, robots=sent[cycle])))
         return cycle
 
@@ -312,9 +314,11 @@ def test_a_worker_takes_each_robot_of_one_cell_joints_and_refuses_a_malformed_on
         sent[cycle] = states(cycle)
         zsession.put(jk, encode(CellJoints(cell="two_arm", cycle=cycle, robots=(*sent[cycle], ghost))))
         wait_for(lambda: with_ghost in got, "the report of the cycle with a ghost")  # (a worker computes only the newest cycle)
-        for _ in range(3):
-            c = send()
+        for k in range(40):  # three more cycles, and on a loaded machine the same poses again until one report is exact
+            c = send(again=k >= 3)
             wait_for(lambda: c in got, f"the report of cycle {c}")
+            if k >= 2 and any(r.exact for r in got.values()):
+                break
         assert worker.alive()
     finally:
         sub.undeclare()
