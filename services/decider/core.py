@@ -381,10 +381,9 @@ class Decider:
             # On a proven lower bound (a query cut by its budget) the true distance may be far above d_min: the HOLD
             # ends as one for bad data does, on the next input above d_min, restarting low. Latched on a bound, two
             # robots held a few cm apart, inside each other's hysteresis, would wait for each other for good.
-            if msg.exact:
-                r.hold_kind = "distance"
-            else:
-                r.hold_kind, r.before_fault = "fault", r.value
+            if not msg.exact:
+                return [self._fault(r, "hold", now_ns)]
+            r.hold_kind = "distance"
             r.value = 0.0
             r.warning_ratio = None
             return [self._emit(r, "hold", now_ns)]
