@@ -731,15 +731,18 @@ def judge_ticks(cell_path, ticks, threshold: float, always_touching: dict | None
 
     ``ticks``: [(tick_number, {robot: q}, {obstacle_id: 4x4}), ...] at consecutive tick numbers
     (a gap raises ValueError); every tick gives every robot's joints, an obstacle not given keeps its
-    last pose (at first the cell's). Per robot, every pair's distance is computed at a tick (proven
-    lower bounds: cylinders as circumscribed prisms) and the following ticks are skipped while each
-    pair's value less how far its two bodies can have moved since stays >= threshold (a robot's body:
-    sum |dq_i| reach_i, see _Robot.reach; an obstacle: |dR|_F r + |dt|, r its radius about its frame
-    origin).
+    last pose (at first the cell's). Every pair of bodies (a robot's link or tool with every other
+    body, and the robot's own checked self pairs) is computed at the first tick (proven lower bounds:
+    cylinders as circumscribed prisms); at a later tick a pair is computed again only where its last
+    value less how far its two bodies can have moved since that value's tick falls below the threshold
+    (a robot's body: sum |dq_i| reach_i, see _Robot.reach; two bodies of one robot: only the joints
+    that move one without the other; an obstacle: |dR|_F r + |dt|, r its radius about its frame
+    origin), so each pair is proven at every tick, by a value of its own or by one of its past ones.
     ``self_threshold`` (default ``threshold``) is the bound for the robot's own pairs;
-    ``always_touching``: {robot: pairs} the engine leaves out, each verified 0 whenever the robot is
-    computed. Returns {robot: {"min_distance" (the smallest value computed, self pairs included),
-    "min_other_distance", "min_self_distance", "exact_ticks", "ticks", "proven_above"}}.
+    ``always_touching``: {robot: pairs} the engine leaves out, each verified 0 at every tick where the
+    robot has a pair computed. Returns {robot: {"min_distance" (the smallest value computed, self pairs
+    included), "min_other_distance", "min_self_distance", "exact_ticks" (ticks with a pair computed),
+    "pairs_computed", "ticks", "proven_above"}}.
     """
     ticks = list(ticks)
     if not ticks:
@@ -752,18 +755,12 @@ def judge_ticks(cell_path, ticks, threshold: float, always_touching: dict | None
     for rid, pairs in (always_touching or {}).items():
         o.set_always_touching(rid, pairs)
     rids = list(o.robots)
-    names = list(o.bodies)
-    index = {n: i for i, n in enumerate(names)}
-    radius = np.array([o.bodies[n].radius for n in names])
     out = {rid: {"min_distance": math.inf, "min_other_distance": math.inf, "min_self_distance": math.inf,
-                 "exact_ticks": 0, "ticks": 0, "proven_above": True} for rid in rids}
-    last: dict[str, tuple] = {}  # robot -> (pair rows, pair cols, pair values, their thresholds, state then)
-    # How far each body can have moved since a past tick, from joint-space steps (no kinematics needed on the
-    # ticks that are skipped): robot bodies by their joints' reach, obstacles by their poses.
+                 "exact_ticks": 0, "pairs_computed": 0, "ticks": 0, "proven_above": True} for rid in rids}
     reach = {rid: r.reach() for rid, r in o.robots.items()}
-    body_reach = [(index[f"{rid}:{ln}"], rid, v) for rid, rr in reach.items() for ln, v in rr.items()]
-    obstacle_rows = [index[f"obstacle:{oid}"] for oid in o.obstacle_ids]
     T_obst = {oid: o.bodies[f"obstacle:{oid}"].T.copy() for oid in o.obstacle_ids}
+    q0 = {rid: np.asarray(ticks[0][1][rid], dtype=float) for rid in rids if rid in ticks[0][1]}
+    books = {rid: _PairBook(o, rid, reach, self_threshold, threshold, q0, T_obst) for rid in rids}
     for _, joints, obstacles in ticks:
         missing = [rid for rid in rids if rid not in joints]
         if missing:
@@ -771,44 +768,31 @@ def judge_ticks(cell_path, ticks, threshold: float, always_touching: dict | None
         for oid, T in (obstacles or {}).items():
             T_obst[oid] = np.asarray(T, dtype=float)
         q_now = {rid: np.asarray(joints[rid], dtype=float) for rid in rids}
-        need = []
-        for rid in rids:
-            out[rid]["ticks"] += 1
-            if rid in last:
-                ia, ib, d, lim, own, W, (q_then, T_then) = last[rid]
-                move = np.zeros(len(names))
-                for row, owner, v in body_reach:
-                    move[row] = float(np.abs(q_now[owner] - q_then[owner]) @ v)
-                for row, oid in zip(obstacle_rows, o.obstacle_ids):
-                    A, B = T_obst[oid], T_then[oid]
-                    dR, dt = A[:3, :3] - B[:3, :3], A[:3, 3] - B[:3, 3]
-                    move[row] = math.sqrt(float((dR * dR).sum())) * radius[row] + math.sqrt(float(dt @ dt))
-                close = move[ia] + move[ib]
-                # two links of one robot: the joints above both move them together, only the others change the gap
-                close[own] = W @ np.abs(q_now[rid] - q_then[rid])
-                if bool(np.all(d - close * (1 + 1e-9) - 1e-12 >= lim)):
-                    continue
-            need.append(rid)
-        if not need:
+        stale = {rid: books[rid].stale(q_now, T_obst) for rid in rids}
+        if not any(m.any() for m in stale.values()):
+            for rid in rids:
+                out[rid]["ticks"] += 1
             continue
-        o.set_joints({rid: joints[rid] for rid in rids})
-        for oid in o.obstacle_ids:
+        # pose only the bodies of the pairs to compute (the others keep older poses, and no pair of theirs is computed)
+        robots, obst = set(), set()
+        for rid in rids:
+            if stale[rid].any():
+                robots.add(rid)
+                robots.update(r for r, (rows, _, _) in books[rid].other.items() if stale[rid][rows].any())
+                obst.update(i for i, (rows, _, _) in books[rid].obst.items() if stale[rid][rows].any())
+        o.set_joints({rid: joints[rid] for rid in robots})
+        for oid in obst:
             o.set_obstacle(oid, T_obst[oid])
-        state = ({rid: q.copy() for rid, q in q_now.items()}, {oid: T.copy() for oid, T in T_obst.items()})
-        pairs: dict = {}
-        o.all_minima(need, include_self=True, lower=True, pairs_out=pairs)
-        for rid in need:
-            mine = [(k, v, o.bodies[k[0]].robot == o.bodies[k[1]].robot) for k, v in pairs.items()
-                    if rid in (o.bodies[k[0]].robot, o.bodies[k[1]].robot)]
-            d = np.array([v for _, v, _ in mine])
-            own = np.array([s for _, _, s in mine], dtype=bool)
-            lim = np.where(own, self_threshold, threshold)
-            W = np.array([_pair_reach(reach[rid][o.bodies[k[0]].link], reach[rid][o.bodies[k[1]].link]) for k, _, s_ in mine if s_])
-            W = W.reshape(int(own.sum()), len(o.robots[rid].joint_names))
-            last[rid] = (np.array([index[k[0]] for k, _, _ in mine]), np.array([index[k[1]] for k, _, _ in mine]), d, lim, own, W,
-                         state)
+        now: dict[tuple[str, str], float] = {}  # this tick's values, a pair of two robots' bodies measured once
+        for rid in rids:
             r = out[rid]
+            r["ticks"] += 1
+            if not stale[rid].any():
+                continue
+            o._verify_touching(rid, True)
+            d, own = books[rid].compute(stale[rid], now, q_now, T_obst)
             r["exact_ticks"] += 1
+            r["pairs_computed"] += int(stale[rid].sum())
             m_other = float(d[~own].min()) if (~own).any() else math.inf
             m_self = float(d[own].min()) if own.any() else math.inf
             r["min_other_distance"] = min(r["min_other_distance"], m_other)
@@ -817,3 +801,66 @@ def judge_ticks(cell_path, ticks, threshold: float, always_touching: dict | None
             if m_other < threshold or m_self < self_threshold:
                 r["proven_above"] = False
     return out
+
+
+class _PairBook:
+    """One robot's pairs for the judge: each pair's last computed value and the state (joints, obstacle poses) it was
+    computed in, to bound how far its two bodies can have moved since."""
+
+    def __init__(self, o: Oracle, rid: str, reach: dict, self_threshold: float, threshold: float, q0: dict, T0: dict):
+        self.o, self.rid = o, rid
+        self.pairs = o._pairs(rid, True)
+        P, nj = len(self.pairs), len(o.robots[rid].joint_names)
+        bodies = [(o.bodies[a], o.bodies[b]) for a, b in self.pairs]
+        self.own = np.array([B.robot == rid for _, B in bodies], dtype=bool)
+        self.lim = np.where(self.own, self_threshold, threshold)
+        self.d = np.full(P, -math.inf)  # nothing proven yet: every pair is computed at the first tick
+        # body a (always this robot's): its joints' reach, and this robot's joints when the value was computed
+        self.Ra = np.array([reach[rid][A.link] for A, _ in bodies]).reshape(P, nj)
+        self.W = np.array([_pair_reach(reach[rid][A.link], reach[rid][B.link]) if B.robot == rid else np.zeros(nj)
+                           for A, B in bodies]).reshape(P, nj)
+        self.Q = np.tile(q0.get(rid, np.zeros(nj)), (P, 1))
+        # body b of another robot, by robot: rows, the body's reach, that robot's joints then
+        self.other = {}
+        for other in o.robots:
+            rows = np.array([k for k, (_, B) in enumerate(bodies) if B.robot == other and other != rid], dtype=int)
+            if len(rows):
+                Rb = np.array([reach[other][bodies[k][1].link] for k in rows])
+                self.other[other] = (rows, Rb, np.tile(q0.get(other, np.zeros(Rb.shape[1])), (len(rows), 1)))
+        # body b an obstacle, by obstacle: rows, its radius about its frame origin, its pose then (per row)
+        self.obst = {}
+        for oid in o.obstacle_ids:
+            rows = np.array([k for k, (_, B) in enumerate(bodies) if B.name == f"obstacle:{oid}"], dtype=int)
+            if len(rows):
+                self.obst[oid] = (rows, o.bodies[f"obstacle:{oid}"].radius, np.tile(T0[oid], (len(rows), 1, 1)))
+
+    def stale(self, q_now: dict, T_now: dict) -> np.ndarray:
+        """The pairs whose last value, less how far their bodies can have moved since, no longer proves their bound."""
+        dq = np.abs(q_now[self.rid] - self.Q)
+        close = np.where(self.own, (dq * self.W).sum(axis=1), (dq * self.Ra).sum(axis=1))
+        for other, (rows, Rb, Qb) in self.other.items():
+            close[rows] += (np.abs(q_now[other] - Qb) * Rb).sum(axis=1)
+        for oid, (rows, radius, Tb) in self.obst.items():
+            A = T_now[oid]
+            dR = (A[:3, :3] - Tb[:, :3, :3]).reshape(len(rows), 9)
+            dt = A[:3, 3] - Tb[:, :3, 3]
+            close[rows] += np.sqrt((dR * dR).sum(axis=1)) * radius + np.sqrt((dt * dt).sum(axis=1))
+        return ~(self.d - close * (1 + 1e-9) - 1e-12 >= self.lim)
+
+    def compute(self, mask: np.ndarray, now: dict, q_now: dict, T_now: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Compute the pairs in ``mask`` at the oracle's current poses; their values and whether each is an own pair."""
+        rows = np.flatnonzero(mask)
+        vals = np.empty(len(rows))
+        for i, k in enumerate(rows):
+            a, b = self.pairs[k]
+            key = (a, b) if a < b else (b, a)
+            if key not in now:
+                now[key] = min(v.d for v in body_pair(self.o.bodies[a], self.o.bodies[b], lower=True))
+            vals[i] = now[key]
+        self.d[rows] = vals
+        self.Q[rows] = q_now[self.rid]
+        for other, (orow, _, Qb) in self.other.items():
+            Qb[mask[orow]] = q_now[other]
+        for oid, (orow, _, Tb) in self.obst.items():
+            Tb[mask[orow]] = T_now[oid]
+        return vals, self.own[rows]

@@ -404,3 +404,53 @@ def test_judge_ticks_rejects_a_gap():
     ticks = _two_arm_ticks(5)
     with pytest.raises(ValueError):
         judge_ticks(TWO_ARM, ticks[:2] + ticks[3:], 0.0)
+
+
+def _panel_ticks(n: int, start: int) -> list:
+    """n ticks at 500 Hz of the panel cell: the arm along its program's first two waypoints (linear in joints), the
+    clamp turning and coming straight at the torch from 0.4 m out, faster than the arm moves, so that the pairs with
+    the moving obstacle decide the verdict."""
+    doc = yaml.safe_load(Path(PANEL).read_text())
+    q0, q1 = (np.array(w["q"]) for w in doc["robots"][0]["program"]["waypoints"][:2])
+    o = Oracle(PANEL)
+    o.set_joints({"xarm7": list(q0 + start / 1000.0 * (q1 - q0))})
+    tip = o.bodies["xarm7:tool"].T[:3, 3]
+    out_dir = np.array([tip[0], tip[1], 0.0]) / np.linalg.norm(tip[:2])
+    out = []
+    for k in range(n):
+        s = (start + k) / 500.0 / 2.0
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec([0.0, 0.0, 0.02 * k]).as_matrix()
+        T[:3, 3] = tip + out_dir * (0.4 - 0.25 * k / n)
+        out.append((start + k, {"xarm7": list(q0 + s * (q1 - q0))}, {"clamp": T}))
+    return out
+
+
+def test_judge_ticks_agrees_with_every_tick_computed_with_a_moving_obstacle():
+    """The judge computes a pair again only when its past value no longer proves it: its verdict and its minima equal
+    those of every pair computed at every tick (the brute force), at thresholds around the true minima."""
+    ticks = _panel_ticks(60, start=700)
+    o = Oracle(PANEL)
+    other, own, clamp = math.inf, math.inf, math.inf
+    for _, q, obst in ticks:
+        o.set_joints(q)
+        o.set_obstacle("clamp", obst["clamp"])
+        pairs = {}
+        o.all_minima(lower=True, pairs_out=pairs)
+        for (a, b), d in pairs.items():
+            if o.bodies[a].robot == o.bodies[b].robot:
+                own = min(own, d)
+            else:
+                other = min(other, d)
+            if "obstacle:clamp" in (a, b):
+                clamp = min(clamp, d)
+    # the clamp comes closest of all other bodies, at the last ticks
+    assert 0.0 < other == clamp < 0.1 and 0.0 < own < math.inf, (other, clamp, own)
+    for t_other, t_own in ((other - 0.02, own - 0.01), (other + 1e-4, 0.0), (0.0, own + 1e-4), (other + 1e-4, own + 1e-4)):
+        r = judge_ticks(PANEL, ticks, t_other, self_threshold=t_own)["xarm7"]
+        assert r["ticks"] == 60 and r["proven_above"] == (other >= t_other and own >= t_own), (t_other, t_own, r)
+        # the judge skipped work: fewer pairs computed than every pair at every tick
+        assert r["pairs_computed"] < 60 * len(o._pairs("xarm7", True)), r
+        # a minimum below its threshold is found exactly; one above it is never understated
+        for found, truth, lim in ((r["min_other_distance"], other, t_other), (r["min_self_distance"], own, t_own)):
+            assert (found == truth) if truth < lim else (found >= truth), (found, truth, lim, r)
