@@ -68,12 +68,14 @@ class Watch:
             s.undeclare()
 
 
-def cell_copy(tmp_path, src, **changes) -> Path:
+def cell_copy(tmp_path, src, policy=None, **changes) -> Path:
+    """The cell file ``src`` written to ``tmp_path`` with top-level ``changes`` and ``policy`` entries changed."""
     d = yaml.safe_load(Path(src).read_text())
     for r in d["robots"]:
         if r.get("tool"):
             r["tool"]["mesh"] = str(Path(src).parent / r["tool"]["mesh"])
     d.update(changes)
+    d["policy"].update(policy or {})
     p = tmp_path / Path(src).name
     p.write_text(yaml.safe_dump(d))
     return p
@@ -95,7 +97,9 @@ def start_pipeline(spawn, router, cell_path, robots, aggregator=(), controller=(
 
 
 def test_workers_and_shards_give_the_engine_answer(spawn, router, zsession, tmp_path):
-    path = cell_copy(tmp_path, TWO_ARM, sharding={"ur10": 2})
+    # four workers, the aggregator, the simulator and the gateway on two cores: at 50 Hz each query has 15 ms, so that
+    # most end exact even on a loaded machine (a cut one is checked as the bound it is)
+    path = cell_copy(tmp_path, TWO_ARM, sharding={"ur10": 2}, rate_hz=50, policy={"budget_ms": 15.0})
     cell = load_cell(path)
     w = Watch(zsession, cell)
     try:
@@ -109,7 +113,7 @@ def test_workers_and_shards_give_the_engine_answer(spawn, router, zsession, tmp_
         scene = Scene(cell)
         checked = cut = 0
         lagged = 0
-        for (rid, cycle), shards in sorted(w.reports.items())[50::40]:
+        for (rid, cycle), shards in sorted(w.reports.items())[50::20]:
             # each report names the cycle of every robot's joints it used
             used = next(iter(shards.values())).inputs
             lagged += any(c != cycle for c in used.values())
