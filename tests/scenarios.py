@@ -161,7 +161,8 @@ def run_scenario(base: str, seed: int, folder: Path) -> tuple[dict, list[str]]:
     # a blocked program never ends: the run stops after a while (the others must have finished by then);
     # otherwise it ends when every program has, and fails if that takes longer than --timeout
     limit = ["--duration", f"{4 * nominal + 20:.1f}"] if what["blocked"] else ["--timeout", "300"]
-    summary, _ = run(path, *limit, record=trace, timeout=600)
+    # judged by the oracle from the trace (check): the run's own true minimum is not needed
+    summary, _ = run(path, *limit, "--no-truth", record=trace, timeout=600)
     return {"what": what, "summary": summary}, check(path, trace, summary, stuck)
 
 

@@ -101,12 +101,21 @@ def test_summary_shape_and_duration():
     s, err = run(TWO_ARM, "--duration", "2")
     assert set(s) == {"cell", "policy", "avoidance", "cycles", "latency_ms", "truth", "cpu_percent", "robots"}
     assert set(s["latency_ms"]) == {"p50", "p99"}
-    assert set(s["truth"]) == {"ticks", "gaps", "computed"} and s["truth"]["gaps"] == 0 and s["truth"]["ticks"] > 500
+    assert set(s["truth"]) == {"ticks", "gaps", "computed", "judged"} and s["truth"]["gaps"] == 0 and s["truth"]["ticks"] > 500
+    assert s["truth"]["judged"] is True and s["truth"]["computed"] > 0
     for r in s["robots"].values():
         assert set(r) == {"min_true_distance", "min_self_distance", "min_override", "holds", "nuisance_holds", "finished",
                           "program_time_s", "nominal_time_s", "held_s", "slowed_s", "holds_why", "waiting"}
         assert r["finished"] is False and r["program_time_s"] is None  # stopped after 2 s, programs take longer
+        assert r["min_true_distance"] > 0.1
     assert "cycle" in err  # live progress went to stderr with --json
+    # --no-truth: the same run, its ticks received and counted, the true minimum not worked out
+    s, err = run(TWO_ARM, "--duration", "2", "--no-truth")
+    assert s["truth"]["judged"] is False and s["truth"]["computed"] == 0 and s["truth"]["ticks"] > 500 and s["truth"]["gaps"] == 0
+    assert all(r["min_true_distance"] is None and r["min_self_distance"] is None for r in s["robots"].values()), s
+    assert "computing the true minimum" not in err
+    out = cellguard("run", TWO_ARM, "--duration", "1", "--no-truth", "--listen", f"tcp/127.0.0.1:{free_port()}")
+    assert out.returncode == 0 and "not judged (--no-truth)" in out.stdout and "true min distance n/a" in out.stdout, out.stdout
 
 
 def test_a_failing_service_stops_the_run_and_says_which(tmp_path):

@@ -41,7 +41,8 @@ def test_robots_that_meet_take_turns_finish_and_never_touch(tmp_path, kind):
     cell = two_arm_variant(tmp_path, kind, ur5_times=HEAD_ON) if kind == "head_on" else \
         two_arm_variant(tmp_path, kind, ur10_waypoints=UR10_LATE)
     c = load_cell(cell)
-    s, err = run(cell, record=tmp_path / "t.mcap", timeout=400)
+    # judged by the oracle from the trace: the run's own true minimum (--no-truth) is not needed
+    s, err = run(cell, "--no-truth", record=tmp_path / "t.mcap", timeout=400)
     verdict = judge(cell, tmp_path / "t.mcap", c.policy.d_min - TOL, self_threshold=0.0)
     for rid, r in s["robots"].items():
         assert r["finished"], (rid, r)
@@ -62,7 +63,7 @@ def test_priority_says_who_goes_first(tmp_path):
     cell.write_text(cell.read_text().replace("  - id: ur5\n", "  - id: ur5\n    priority: 1\n")
                     .replace("  - id: ur10\n", "  - id: ur10\n    priority: 0\n"))
     c = load_cell(cell)
-    s, _ = run(cell, record=tmp_path / "t.mcap", timeout=400)
+    s, _ = run(cell, "--no-truth", record=tmp_path / "t.mcap", timeout=400)
     assert all(r["finished"] for r in s["robots"].values()), s
     assert not [o for o in overrides(tmp_path / "t.mcap", "ur10") if o["reason"] == "yield"]
     assert [o for o in overrides(tmp_path / "t.mcap", "ur5") if o["reason"] == "yield"]

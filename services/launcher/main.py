@@ -32,6 +32,10 @@ def add_arguments(p) -> None:
                    help=f"Zenoh endpoint the run listens on, for any subscriber to watch (default {DEFAULT_ENDPOINT})")
     p.add_argument("--logs", metavar="DIR", help="keep every process's output in DIR (default: a temporary folder, removed)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--no-truth", action="store_true",
+                   help="skip the true minimum distance over every simulator tick at the end (the summary's "
+                        "min_true_distance and min_self_distance are null): a long run's summary at once, its trace "
+                        "(--record) still holds every tick to judge later")
     p.add_argument("--pin-workers", action="store_true",
                    help="pin each distance worker to its own CPU (round robin over the CPUs this process may use)")
     p.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up if the programs have not finished after S seconds")
@@ -177,7 +181,7 @@ def _run(cell, args, logdir: Path, out) -> dict:
     from services.common.cellshare import serve
     from services.common.zenoh_io import Inbox, make_config, stop_flag
     from services.launcher.core import RunLog
-    from services.launcher.truth import true_min_distances
+    from services.launcher.truth import true_min_in_parallel
 
     policy = args.policy or cell.policy.kind
     avoidance = not args.no_avoidance
@@ -300,11 +304,16 @@ def _run(cell, args, logdir: Path, out) -> dict:
         session.close()
         for s, h in old.items():
             signal.signal(s, h)
-    print(f"computing the true minimum distance over {len(log.truth)} simulator ticks ...", file=out, flush=True)
-    true_min, computed, self_min = true_min_distances(cell, log.truth)
+    if args.no_truth:
+        true_min, computed, self_min = {}, 0, {}
+    else:
+        print(f"computing the true minimum distance over {len(log.truth)} simulator ticks ...", file=out, flush=True)
+        true_min, computed, self_min = true_min_in_parallel(cell, log.truth)
     if log.truth_gaps():
         raise RunFailed(f"{log.truth_gaps()} simulator ticks never arrived: the true minimum would not cover them")
-    return log.summary(policy, avoidance, true_min, self_min, computed)
+    s = log.summary(policy, avoidance, true_min, self_min, computed)
+    s["truth"]["judged"] = not args.no_truth
+    return s
 
 
 def _tail(text: str, n: int = 6) -> str:
@@ -315,7 +324,10 @@ def _tail(text: str, n: int = 6) -> str:
 def _print_summary(s: dict, out) -> None:
     print(f"cell {s['cell']}, policy {s['policy']}, avoidance {'on' if s['avoidance'] else 'off'}, {s['cycles']} cycles", file=out)
     tr = s["truth"]
-    print(f"judged {tr['ticks']} simulator ticks (none missing), {tr['computed']} computed exactly", file=out)
+    if tr["judged"]:
+        print(f"judged {tr['ticks']} simulator ticks (none missing), {tr['computed']} computed exactly", file=out)
+    else:
+        print(f"{tr['ticks']} simulator ticks (none missing), not judged (--no-truth)", file=out)
     lat = s["latency_ms"]
     if lat["p50"] is not None:
         print(f"loop latency (joints received -> override sent): p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms", file=out)

@@ -4,11 +4,19 @@ Between two configurations no point of a robot moves farther than sum_i |dq_i| *
 R_i bounds the distance of any point downstream of joint i from that joint (chain lengths
 plus mesh radii). So a tick whose last exact distance minus the displacement since cannot go
 below the running minimum is skipped; every other tick is computed with the exact engine.
+
+A run's ticks are cut into contiguous pieces, each worked out on its own (its first tick computed, the
+skipping as above within it) by a pool of processes, one per CPU: the minimum of the pieces' minima is
+the minimum over every tick.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
@@ -75,6 +83,41 @@ def true_min_distances(cell: Cell, ticks: list[tuple[int, dict[str, tuple[float,
                     best_self[rid] = min(best_self[rid], d_self)
         prev = (stamp, joints, poses)
     return best, computed, best_self
+
+
+PIECES_PER_PROCESS = 4  # pieces of the run per process of the pool: a piece near a minimum costs more than one far
+MIN_PIECE = 1000  # ticks: fewer than this per piece and the run is worked out in this process alone
+
+
+def true_min_in_parallel(cell: Cell, ticks: list, processes: int | None = None) -> tuple[dict[str, float], int, dict[str, float]]:
+    """``true_min_distances`` of every tick, the run cut into pieces for a pool of ``processes`` (default: the CPUs
+    this process may use). Each process loads the cell from its file (``cell.path``) once; a cell that has no file
+    (one fetched from the network) is worked out here alone."""
+    n = len(os.sched_getaffinity(0)) if processes is None else processes
+    pieces = min(n * PIECES_PER_PROCESS, len(ticks) // MIN_PIECE)
+    if n <= 1 or pieces <= 1 or not os.path.isfile(cell.path):
+        return true_min_distances(cell, ticks)
+    bounds = np.linspace(0, len(ticks), pieces + 1).astype(int)
+    chunks = [ticks[a:b] for a, b in zip(bounds, bounds[1:])]
+    # spawned, not forked: the caller may hold threads (Zenoh's) that a forked child would inherit mid-work
+    with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn")) as pool:
+        parts = list(pool.map(_piece_min, [str(cell.path)] * len(chunks), chunks))
+    best = {r.id: min(p[0][r.id] for p in parts) for r in cell.robots}
+    best_self = {r.id: min(p[2][r.id] for p in parts) for r in cell.robots}
+    return best, sum(p[1] for p in parts), best_self
+
+
+@functools.cache
+def _scene_of(path: str) -> tuple[Cell, Scene]:
+    from services.common.cell import load_cell
+
+    cell = load_cell(path)
+    return cell, Scene(cell)
+
+
+def _piece_min(path: str, ticks: list):
+    cell, scene = _scene_of(path)
+    return true_min_distances(cell, ticks, scene)
 
 
 def _angle(R: np.ndarray) -> float:
