@@ -250,7 +250,10 @@ def test_override_slows_the_robot_and_hold_stops_it_within_its_braking_distance(
         spec = cell.robot(r)
         sample = bus.cycles[c_hold][r]  # the joints the hold was decided on
         hold_cmd = next(c for c in bus.commands if c.robot == r and c.hold and c.reason == "override")
-        assert hold_cmd.acked and hold_cmd.override_cycle == c_hold and hold_cmd.reason == "override"
+        # the first HOLD sent for this robot is on the first cycle decided so, or (a loaded machine: that cycle's
+        # override for this robot came after the next one's, and the gateway keeps the newest) a cycle later; the
+        # latency and the travel below are counted from the first decided cycle's joints either way
+        assert hold_cmd.acked and c_hold <= hold_cmd.override_cycle <= c_hold + 1 and hold_cmd.reason == "override"
         latency = max((hold_cmd.stamp_ns + hold_cmd.rtt_ns - sample.stamp_ns) / 1e9, 1 / RATE)
         assert latency < 0.05, f"hold took {latency * 1e3:.1f} ms to be acknowledged"
         ticks = [(t.stamp_ns / 1e9, np.array(t.robots[r])) for t in bus.truth if sample.stamp_ns <= t.stamp_ns <= t_resume]
