@@ -759,8 +759,7 @@ def judge_ticks(cell_path, ticks, threshold: float, always_touching: dict | None
                  "exact_ticks": 0, "pairs_computed": 0, "ticks": 0, "proven_above": True} for rid in rids}
     reach = {rid: r.reach() for rid, r in o.robots.items()}
     T_obst = {oid: o.bodies[f"obstacle:{oid}"].T.copy() for oid in o.obstacle_ids}
-    q0 = {rid: np.asarray(ticks[0][1][rid], dtype=float) for rid in rids if rid in ticks[0][1]}
-    books = {rid: _PairBook(o, rid, reach, self_threshold, threshold, q0, T_obst) for rid in rids}
+    books = {rid: _PairBook(o, rid, reach, self_threshold, threshold) for rid in rids}
     for _, joints, obstacles in ticks:
         missing = [rid for rid in rids if rid not in joints]
         if missing:
@@ -768,10 +767,10 @@ def judge_ticks(cell_path, ticks, threshold: float, always_touching: dict | None
         for oid, T in (obstacles or {}).items():
             T_obst[oid] = np.asarray(T, dtype=float)
         q_now = {rid: np.asarray(joints[rid], dtype=float) for rid in rids}
+        for rid in rids:
+            out[rid]["ticks"] += 1
         stale = {rid: books[rid].stale(q_now, T_obst) for rid in rids}
         if not any(m.any() for m in stale.values()):
-            for rid in rids:
-                out[rid]["ticks"] += 1
             continue
         # pose only the bodies of the pairs to compute (the others keep older poses, and no pair of theirs is computed)
         robots, obst = set(), set()
@@ -785,10 +784,9 @@ def judge_ticks(cell_path, ticks, threshold: float, always_touching: dict | None
             o.set_obstacle(oid, T_obst[oid])
         now: dict[tuple[str, str], float] = {}  # this tick's values, a pair of two robots' bodies measured once
         for rid in rids:
-            r = out[rid]
-            r["ticks"] += 1
             if not stale[rid].any():
                 continue
+            r = out[rid]
             o._verify_touching(rid, True)
             d, own = books[rid].compute(stale[rid], now, q_now, T_obst)
             r["exact_ticks"] += 1
@@ -807,32 +805,33 @@ class _PairBook:
     """One robot's pairs for the judge: each pair's last computed value and the state (joints, obstacle poses) it was
     computed in, to bound how far its two bodies can have moved since."""
 
-    def __init__(self, o: Oracle, rid: str, reach: dict, self_threshold: float, threshold: float, q0: dict, T0: dict):
+    def __init__(self, o: Oracle, rid: str, reach: dict, self_threshold: float, threshold: float):
         self.o, self.rid = o, rid
         self.pairs = o._pairs(rid, True)
         P, nj = len(self.pairs), len(o.robots[rid].joint_names)
         bodies = [(o.bodies[a], o.bodies[b]) for a, b in self.pairs]
         self.own = np.array([B.robot == rid for _, B in bodies], dtype=bool)
         self.lim = np.where(self.own, self_threshold, threshold)
-        self.d = np.full(P, -math.inf)  # nothing proven yet: every pair is computed at the first tick
+        # nothing proven yet: every pair is computed at the first tick, which sets the states below (zeros until then)
+        self.d = np.full(P, -math.inf)
         # body a (always this robot's): its joints' reach, and this robot's joints when the value was computed
         self.Ra = np.array([reach[rid][A.link] for A, _ in bodies]).reshape(P, nj)
         self.W = np.array([_pair_reach(reach[rid][A.link], reach[rid][B.link]) if B.robot == rid else np.zeros(nj)
                            for A, B in bodies]).reshape(P, nj)
-        self.Q = np.tile(q0.get(rid, np.zeros(nj)), (P, 1))
+        self.Q = np.zeros((P, nj))
         # body b of another robot, by robot: rows, the body's reach, that robot's joints then
         self.other = {}
         for other in o.robots:
             rows = np.array([k for k, (_, B) in enumerate(bodies) if B.robot == other and other != rid], dtype=int)
             if len(rows):
                 Rb = np.array([reach[other][bodies[k][1].link] for k in rows])
-                self.other[other] = (rows, Rb, np.tile(q0.get(other, np.zeros(Rb.shape[1])), (len(rows), 1)))
+                self.other[other] = (rows, Rb, np.zeros(Rb.shape))
         # body b an obstacle, by obstacle: rows, its radius about its frame origin, its pose then (per row)
         self.obst = {}
         for oid in o.obstacle_ids:
             rows = np.array([k for k, (_, B) in enumerate(bodies) if B.name == f"obstacle:{oid}"], dtype=int)
             if len(rows):
-                self.obst[oid] = (rows, o.bodies[f"obstacle:{oid}"].radius, np.tile(T0[oid], (len(rows), 1, 1)))
+                self.obst[oid] = (rows, o.bodies[f"obstacle:{oid}"].radius, np.zeros((len(rows), 4, 4)))
 
     def stale(self, q_now: dict, T_now: dict) -> np.ndarray:
         """The pairs whose last value, less how far their bodies can have moved since, no longer proves their bound."""
