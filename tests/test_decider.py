@@ -639,3 +639,22 @@ def test_joint_states_decide_nothing_under_a_real_policy(cell):
     assert dec.on_joints(joint_state(), T0) == []
     with pytest.raises(ValueError, match="unknown policy"):
         Decider(cell, "none")
+
+
+def test_the_start_up_hold_state_for_replay_is_what_the_deadline_leaves(cell):
+    """held_before_start puts a robot where the start-up deadline HOLD puts it: the next good Closest releases it to
+    the restart value, as after a real deadline HOLD; a robot already decided on refuses it; rewind undoes a step."""
+    live = Decider(cell, start_ns=T0)
+    assert [o.robot for o in live.tick(T0 + live.deadline_ns + 1)] == ["ur5", "ur10"]  # nothing heard: both held
+    c = closest(1.0, cycle=1)
+    want = live.on_closest(c, T0 + live.deadline_ns + 2 * MS)[0]
+    dec = Decider(cell, start_ns=T0)
+    snap = dec.snapshot("ur5")
+    fresh = dec.on_closest(c, T0 + dec.deadline_ns + 2 * MS)[0]
+    assert fresh.value != want.value  # a decider that never held it goes on from its start value
+    with pytest.raises(ValueError, match="decided on"):
+        dec.held_before_start("ur5")
+    dec.rewind(snap)
+    dec.held_before_start("ur5")
+    assert dec.state("ur5").hold and dec.state("ur5").reason == "deadline"
+    assert encode(dec.on_closest(c, T0 + dec.deadline_ns + 2 * MS)[0]) == encode(want)

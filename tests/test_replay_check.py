@@ -114,6 +114,55 @@ def test_a_tampered_distance_fails(trace, tmp_path):
     assert out.returncode == 1 and f"{target['topic']} at cycle {target['cycle']}" in out.stderr, out.stderr
 
 
+def _without_the_start_up_holds(bump=0.0):
+    """A rewrite that drops each robot's deadline HOLDs made before its first Closest (as a recorder that joined a
+    moment after them has not got them), and adds ``bump`` to the value of ur5's first decision on a Closest."""
+    seen = {"dropped": 0, "first": {}}
+
+    def change(topic, data):
+        if not topic.endswith("/override"):
+            return None
+        d = json.loads(data)
+        if d["robot"] in seen["first"]:
+            return None
+        if d["reason"] == "deadline":
+            seen["dropped"] += 1
+            return DROP
+        seen["first"][d["robot"]] = d
+        if bump and d["robot"] == "ur5":
+            d["value"] = round(d["value"] + bump, 6)
+            return json.dumps(d, separators=(",", ":")).encode()
+        return None
+
+    return change, seen
+
+
+def test_a_recording_begun_after_the_start_up_holds_checks_equal_and_says_so(trace, tmp_path):
+    """The decider holds each robot it has not heard from one deadline after it starts: a recorder that joined later
+    has not got those HOLDs, and a robot's first decision (a release from them) is not what a decider that never held
+    it makes. The check makes it from the state the HOLD leaves, and says so; untouched, it says nothing of it."""
+    out = check(trace)
+    assert out.returncode == 0 and "held for the start-up deadline" not in out.stdout, out.stdout + out.stderr
+    change, seen = _without_the_start_up_holds()
+    late = tmp_path / "joined-late.mcap"
+    rewrite(trace, late, change)
+    # the run did hold both robots at start-up, and released them at 10 %
+    assert seen["dropped"] > 0 and {r: d["value"] for r, d in seen["first"].items()} == {"ur5": 0.1, "ur10": 0.1}, seen
+    out = check(late)
+    assert out.returncode == 0, out.stderr
+    assert "ur10, ur5: held for the start-up deadline before the recording began" in out.stdout, out.stdout
+
+
+def test_a_tampered_first_decision_after_the_start_up_holds_still_fails(trace, tmp_path):
+    # neither start-up state (never held, held for the deadline) reproduces a first decision made faster
+    change, seen = _without_the_start_up_holds(bump=0.02)
+    bad = tmp_path / "joined-late-tampered.mcap"
+    rewrite(trace, bad, change)
+    out = check(bad)
+    assert out.returncode == 1, out.stdout
+    assert f"difference on cellguard/two_arm/robot/ur5/override at cycle {seen['first']['ur5']['cycle']}" in out.stderr, out.stderr
+
+
 def test_check_of_a_file_that_is_not_a_trace(tmp_path):
     p = tmp_path / "junk.mcap"
     p.write_bytes(b"not an mcap file at all")

@@ -77,6 +77,7 @@ def run(args) -> int:
             count["published"] += 1
             count["incomplete"] += incomplete
 
+    svc.out.declare(keys.closest(cell.name, r.id) for r in cell.robots)
     subscribe_reports(svc, agg, publish, time.time_ns)
     svc.alive(cell.name)
     # Wake at least a few times per deadline so incomplete cycles go out on time.

@@ -74,9 +74,14 @@ class Outbox:
         self.unsent = 0  # messages that broke the contract (a non-finite number) and were not published
         self._limiter = None
 
-    def put(self, key: str, msg: Message, block: bool = False) -> None:
-        """``block``: this key's samples are never dropped under congestion (the publisher waits instead), for
-        data whose every sample counts (the simulator's ground truth that judges a run)."""
+    def declare(self, keys, block: bool = False) -> None:
+        """Declare the publishers of ``keys`` now, at start-up: a service's first output (the decider's start-up HOLD
+        one deadline after it starts) then goes out on routes that had that long to settle, not on a publisher
+        declared in the same instant."""
+        for key in keys:
+            self._publisher(key, block)
+
+    def _publisher(self, key: str, block: bool):
         pub = self._pubs.get(key)
         if pub is None:
             import zenoh
@@ -84,6 +89,12 @@ class Outbox:
             cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
             pub = self.session.declare_publisher(key, encoding=self._enc, congestion_control=cc)
             self._pubs[key] = pub
+        return pub
+
+    def put(self, key: str, msg: Message, block: bool = False) -> None:
+        """``block``: this key's samples are never dropped under congestion (the publisher waits instead), for
+        data whose every sample counts (the simulator's ground truth that judges a run)."""
+        pub = self._publisher(key, block)
         try:
             data = encode(msg)
         except ProtocolError as exc:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -480,6 +481,32 @@ class Decider:
         if not stamps:
             raise ValueError("no recorded Override to restore the decider's start from")
         self.start_ns = min(stamps) - self.deadline_ns - 1
+
+    def held_before_start(self, robot: str) -> None:
+        """For replay of a trace whose recording began after this decider's start-up: put the robot in the state the
+        start-up deadline HOLD leaves (held for missing data; good data releases it to at most the value it had).
+
+        That HOLD is the one decision a decider makes before any input, so it is the one a recorder that joined a
+        moment late can miss. Call it only on a robot not yet decided on (the check in services/replay does, when its
+        first recorded decision is reproduced from this state and not from the fresh one).
+        """
+        r = self._robot(robot)
+        if r.arrival_ns is not None or r.hold_kind is not None:
+            raise ValueError(f"{robot} has been decided on or is held: not a start-up state")
+        r.overdue, r.data_ok = True, False
+        r.hold_kind, r.before_fault, r.value, r.reason = "fault", r.value, 0.0, "deadline"
+
+    def snapshot(self, robot: str):
+        """An opaque copy of one robot's decision state (and the coordinator's progress), for ``rewind``."""
+        progress = dict(self.coordinator.progress) if self.coordinator is not None else None
+        return robot, dataclasses.replace(self._robot(robot)), progress
+
+    def rewind(self, snap) -> None:
+        """Put back what ``snapshot`` copied (a replay trying another start-up state)."""
+        robot, r, progress = snap
+        self._robots[robot] = dataclasses.replace(r)
+        if progress is not None:
+            self.coordinator.progress = dict(progress)
 
     def late_bound(self, robot: str, now_ns: int) -> tuple[float, float | None]:
         """Proven lower bounds at decider time now_ns on the robot's distance to everything else and to its own links,

@@ -69,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
     clock = svc.clock
     svc.alive(cell.name)
     override_keys = {r: keys.override(cell.name, r) for r in core.robots}
+    svc.out.declare(override_keys.values())
     core.start_ns = clock()
     # A Closest older than the newest one taken, or further ahead than the gateway can have counted, never
     # reaches the step: decided on, it would move the robot's override by data of another time.
@@ -154,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
 
         agg = Aggregator(cell, int(default_deadline_s(cell) * 1e9))
         closest_keys = {r: keys.closest(cell.name, r) for r in core.robots}
+        svc.out.declare(closest_keys.values())
 
         def aggregated(closests) -> None:
             for c in closests:

@@ -12,6 +12,11 @@ given (the aggregator and decider checks use it as recorded) and checked as a bo
 recomputed without a budget being no smaller than each recorded distance (overall, per link and the
 self pair).
 
+The one thing of the decider's past a trace may lack is its start-up: a decider holds each robot it has not heard
+from one deadline after it starts, and a recorder that joined a moment later has not got that HOLD. A robot's first
+recorded decision on a Closest that a decider which never held it does not reproduce is made again from the state
+that HOLD leaves; when that reproduces it, the robot is named in the result line as held before the recording began.
+
 A record on a message key that does not decode is input to no step and output of none that could be
 compared: the check counts such records and fails on them (Undecodable) after checking the rest.
 """
@@ -47,11 +52,15 @@ class CheckResult:
     skipped: dict = field(default_factory=lambda: defaultdict(int))  # outputs whose inputs the trace lacks
     undecodable: dict = field(default_factory=lambda: defaultdict(int))  # records on message keys that do not decode, per kind
     first_undecodable: str = ""  # where the first of them is, and why
+    held_before_trace: list = field(default_factory=list)  # robots held for the deadline at start-up before the recording began
 
     def line(self) -> str:
         s = f"replay --check: {self.reports} distance reports, {self.closest} closest, {self.overrides} overrides recomputed and equal"
         if self.bounds:
             s += f" ({self.bounds} reports ended on a bound when their budget ran out: each recorded bound <= the exact value recomputed)"
+        if self.held_before_trace:
+            s += (f" ({', '.join(sorted(self.held_before_trace))}: held for the start-up deadline before the recording began, "
+                  "as the first recorded decision shows)")
         if self.skipped:
             s += " (not checkable, inputs not in the trace: " + ", ".join(f"{n} {k}" for k, n in sorted(self.skipped.items())) + ")"
         return s
@@ -262,6 +271,7 @@ def _check_decider(cell, msgs, res: CheckResult) -> None:
     closest: dict[tuple[str, int], Closest] = {(m.robot, m.cycle): m for _, k, _, m in msgs if k.kind == "closest"}
     resumes = sorted((m for _, k, _, m in msgs if k.kind == "resume"), key=lambda r: r.stamp_ns)
     pending_tick: dict[int, list[Override]] = {}
+    decided_on: set[str] = set()  # robots whose first recorded decision on a Closest has been made again
     for _, topic, m in sorted(decided, key=lambda x: x[2].stamp_ns):
         if m.policy == POLICY_OFF:
             continue
@@ -286,12 +296,33 @@ def _check_decider(cell, msgs, res: CheckResult) -> None:
             if c is None:
                 res.skipped["overrides"] += 1
                 continue
+            fresh = m.robot not in decided_on and not dec.state(m.robot).hold
+            decided_on.add(m.robot)
+            snap = dec.snapshot(m.robot) if fresh else None
             got = dec.on_closest(c, now)
+            if fresh and got and _differs(got[0], m):
+                # The robot's first decision on a Closest, not reproduced from a decider that never held it: the
+                # recording may have begun just after the start-up deadline HOLD (the one decision made before any
+                # input). Reproduced from that state, it counts as such; otherwise the difference stands.
+                dec.rewind(snap)
+                dec.held_before_start(m.robot)
+                again = dec.on_closest(c, now)
+                if again and not _differs(again[0], m):
+                    got = again
+                    res.held_before_trace.append(m.robot)
+                else:
+                    dec.rewind(snap)
+                    got = dec.on_closest(c, now)
         if not got:
             raise Mismatch(topic, m.cycle, f"recorded an Override ({m.reason}), the decider step made none")
         got[0] = msgspec.structs.replace(got[0], decider=m.decider)  # which process made it is no part of the decision
-        if encode(got[0]) != encode(m):
+        if _differs(got[0], m):
             diff = [f for f in m.__struct_fields__ if getattr(m, f) != getattr(got[0], f)]
             raise Mismatch(topic, m.cycle, "override differs in " + ", ".join(
                 f"{f} (recorded {getattr(m, f)!r}, recomputed {getattr(got[0], f)!r})" for f in diff))
         res.overrides += 1
+
+
+def _differs(got: Override, want: Override) -> bool:
+    """Whether a recomputed Override is not bit-identical to the recorded one (the deciding process aside)."""
+    return encode(msgspec.structs.replace(got, decider=want.decider)) != encode(want)

@@ -75,6 +75,7 @@ def run(args) -> int:
     svc.subscribe(keys.all_obstacle_poses(cell.name), lambda s: take(POSE, s))
     svc.alive(cell.name, f"{args.robot}-{worker.shard}-{instance_id()}")
     key = keys.distance(cell.name, args.robot, worker.shard)
+    svc.out.declare([key])
 
     worker.warm_up()
     svc.ready(f"worker {args.robot} shard {worker.shard} ready: {len(worker.links)} links")
