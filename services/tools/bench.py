@@ -351,7 +351,7 @@ def loop_run(cell_path: str, rate: float, seconds: float, tuned: bool = False) -
     trace = folder / "run.mcap"
     logs = folder / "logs"
     args = [sys.executable, "-m", "services.cli", "run", cell, "--duration", str(seconds), "--record", str(trace), "--json",
-            "--listen", f"tcp/127.0.0.1:{_free_port()}", "--logs", str(logs), "--timeout", str(seconds + 60)]
+            "--listen", f"tcp/127.0.0.1:{_free_port()}", "--logs", str(logs), "--timeout", str(seconds + 60), "--no-truth"]
     if tuned:
         args += ["--pin-workers", "--cpu-latency-us", "0"]
     env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
