@@ -310,9 +310,7 @@ def _check_decider(cell, msgs, res: CheckResult) -> None:
                 if again and not _differs(again[0], m):
                     got = again
                     res.held_before_trace.append(m.robot)
-                else:
-                    dec.rewind(snap)
-                    got = dec.on_closest(c, now)
+                # else: the fresh decision's difference is reported below (the check ends there, whatever the state)
         if not got:
             raise Mismatch(topic, m.cycle, f"recorded an Override ({m.reason}), the decider step made none")
         got[0] = msgspec.structs.replace(got[0], decider=m.decider)  # which process made it is no part of the decision
