@@ -26,7 +26,10 @@ from protocol.errors import ProtocolError
 #   4 - one joints message per cycle for every robot: CellJoints on cellguard/<cell>/joints in place of a JointState
 #       per robot on cellguard/<cell>/robot/<robot>/joints (each subscriber took N samples a cycle); JointState stays,
 #       as the per-robot element of CellJoints. SimTruth carries the consecutive ticks since the last one
-#       (``ticks``), a sample every few ticks instead of one per tick.
+#       (``ticks``), a sample every few ticks instead of one per tick. Later, with a default: SelfPair carries its
+#       own ``exact``, and the ``exact`` of DistanceReport and Closest speaks of distance and the link minima only
+#       (before, an own-pair search cut by the budget marked the whole report inexact: the world pair's proven
+#       separation direction was dropped and its full relative speed counted as closing).
 SCHEMA_VERSION = 4
 
 # The same name is used as the Zenoh encoding and the MCAP message encoding.
@@ -122,6 +125,8 @@ class SelfPair(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=
     point_velocity: Annotated[Vec3, _doc("m/s in the cell frame, of point moving with link")]
     other_velocity: Annotated[Vec3, _doc("m/s in the cell frame, of other_point moving with other")]
     approach_speed: Annotated[float, _doc("m/s, positive when the two points close in (set by the aggregator)")] = 0.0
+    exact: Annotated[bool, _doc("false: the own-pair search ran out of its time budget, and distance is a proven lower bound "
+                                "(never above the true value) from the pair named, the two points fixed to its links")] = True
 
 
 class DistanceReport(Message, frozen=True, kw_only=True):
@@ -147,8 +152,9 @@ class DistanceReport(Message, frozen=True, kw_only=True):
     poses: Annotated[dict[str, int], _doc("dynamic obstacle -> stamp_ns of the pose used")] = {}
     self_pair: Annotated[SelfPair | None, _doc("own links within the self horizon, closest first")] = None
     positions: Annotated[tuple[float, ...], _doc("the robot's own joint positions it measured with, rad (m for prismatic)")] = ()
-    exact: Annotated[bool, _doc("false: the query's time budget ran out, and distance, the link minima and self_pair may be proven "
-                                "lower bounds (never above the true values); link and other name the pair the bound is from")] = True
+    exact: Annotated[bool, _doc("false: the query's time budget ran out, and distance and the link minima may be proven lower "
+                                "bounds (never above the true values); link and other name the pair the bound is from (the "
+                                "own pairs say theirs in self_pair.exact)")] = True
     gap: Annotated[float, msgspec.Meta(ge=0.0, description="m: the true minimum lies in [distance, distance + gap]; 0 when exact")] = 0.0
     max_speed: Annotated[Annotated[float, msgspec.Meta(ge=0.0)] | None,
                          _doc("m/s: no point of the robot's bodies moved faster at stamp_ns (from the joint velocities "
@@ -156,6 +162,11 @@ class DistanceReport(Message, frozen=True, kw_only=True):
     max_self_speed: Annotated[Annotated[float, msgspec.Meta(ge=0.0)] | None,
                               _doc("m/s: no pair of the robot's own checked links closed faster at stamp_ns (the joints "
                                    "between them); None: unknown")] = None
+
+    @property
+    def all_exact(self) -> bool:
+        """Nothing in it is a bound: the distance, the link minima and the own pair all exact."""
+        return self.exact and (self.self_pair is None or self.self_pair.exact)
 
 
 class Closest(Message, frozen=True, kw_only=True):
@@ -179,8 +190,8 @@ class Closest(Message, frozen=True, kw_only=True):
     missing: Annotated[tuple[str, ...], _doc('shards that did not report in time, "unknown:<id>" for a body with no recent data')] = ()
     self_pair: Annotated[SelfPair | None, _doc("the closest pair of the robot's own links, when within the self horizon")] = None
     positions: Annotated[tuple[float, ...], _doc("the robot's joint positions of this cycle (where it is along its program)")] = ()
-    exact: Annotated[bool, _doc("false: a shard's query ran out of time: distance and self_pair may be proven lower bounds "
-                                "(never above the true values)")] = True
+    exact: Annotated[bool, _doc("false: a shard's query ran out of time: distance may be a proven lower bound (never above "
+                                "the true value; the own pairs say theirs in self_pair.exact)")] = True
     gap: Annotated[float, msgspec.Meta(ge=0.0, description="m: the true minimum lies in [distance, distance + gap]; 0 when exact")] = 0.0
     max_speed: Annotated[Annotated[float, msgspec.Meta(ge=0.0)] | None,
                          _doc("m/s: no point of the robot's bodies moved faster at stamp_ns (from the joint velocities "
@@ -188,6 +199,11 @@ class Closest(Message, frozen=True, kw_only=True):
     max_self_speed: Annotated[Annotated[float, msgspec.Meta(ge=0.0)] | None,
                               _doc("m/s: no pair of the robot's own checked links closed faster at stamp_ns (the joints "
                                    "between them); None: unknown")] = None
+
+    @property
+    def all_exact(self) -> bool:
+        """Nothing in it is a bound: the distance, the link minima and the own pair all exact."""
+        return self.exact and (self.self_pair is None or self.self_pair.exact)
 
 
 class Override(Message, frozen=True, kw_only=True):

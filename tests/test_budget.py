@@ -16,7 +16,7 @@ import pytest
 
 import factories
 from conftest import PANEL, ROOT, TWO_ARM
-from protocol.messages import Closest, DistanceReport, decode, encode
+from protocol.messages import Closest, DistanceReport, SelfPair, decode, encode
 from services.aggregator.core import Aggregator
 from services.common.cell import CellError, load_cell, parse_cell, query_budget_ns
 from services.common.engine import Budget, Scene
@@ -260,6 +260,94 @@ def test_the_aggregator_passes_the_bound_on_with_a_conservative_approach(two_arm
     exact = _reports(two_arm, q, None)["ur5"]
     (e,), _ = Aggregator(two_arm, deadline_ns=10 * MS).on_report(exact, 10**12)
     assert e.exact and e.gap == 0.0
+
+
+def _fold_cut_in_the_self_search():
+    """tests/data/fold.yaml's UR10 folding in, 2.4 s along (torch ~2 cm from its upper arm, the post ~2 m off), on
+    the worker's budget: its exact report, and a report whose budget ran out in the own pairs' search only."""
+    cell = load_cell(ROOT / "tests" / "data" / "fold.yaml")
+    r = cell.robots[0]
+    traj = trajectory(r)
+    js = _js(cell, r.id, 7, traj.position(2.4), traj.velocity(2.4))
+
+    def report(budget_ns):
+        w = Worker(cell, r.id, scene=Scene(cell))
+        w.on_joints(js)
+        if budget_ns is None:
+            return w.compute()
+        w.budget_ns = budget_ns
+        clock = itertools.count(0, 1000)  # one us per look
+        return w.compute(lambda: next(clock))
+
+    for budget_ns in range(60_000, 400_000, 4_000):
+        cut = report(budget_ns)
+        if cut.exact and cut.self_pair is not None and not cut.self_pair.exact:
+            return cell, report(None), cut
+    raise AssertionError("no budget cut the fold's own-pair search alone")
+
+
+def test_a_cut_in_the_own_pairs_search_leaves_the_world_answer_exact_and_its_direction():
+    """The own pairs' search ran out, the world search did not: the report's distance, witness points and velocities
+    are the exact ones (exact true), only self_pair is a bound (its own exact false); the aggregator keeps the world
+    pair's separation direction, so its approach speed is the signed one of the exact report (receding: negative),
+    not the full relative speed a bound gets."""
+    cell, exact, cut = _fold_cut_in_the_self_search()
+    assert exact.all_exact and not cut.all_exact and cut.gap == 0.0
+    assert abs(cut.distance - exact.distance) <= TOL and (cut.link, cut.other) == (exact.link, exact.other)
+    assert cut.point_velocity == exact.point_velocity and cut.other_velocity == exact.other_velocity
+    assert cut.self_pair.distance <= exact.self_pair.distance + TOL and exact.self_pair.exact
+    assert decode(encode(cut), DistanceReport).self_pair.exact is False
+    (c,), _ = Aggregator(cell, deadline_ns=10 * MS).on_report(cut, 10**12)
+    (e,), _ = Aggregator(cell, deadline_ns=10 * MS).on_report(exact, 10**12)
+    assert c.exact and c.gap == 0.0 and not c.self_pair.exact and e.self_pair.exact
+    assert c.approach_speed == pytest.approx(e.approach_speed, abs=1e-12)
+    # the link moving straight away from the post at 0.2 m/s: receding on the cut report as on an exact one; a
+    # world bound (exact false) would count all of it as closing
+    n = np.array(cut.other_point) - np.array(cut.point)
+    away = tuple(map(float, -0.2 * n / np.linalg.norm(n)))
+    for rep, want in ((cut, -0.2), (msgspec.structs.replace(cut, exact=False), 0.2)):
+        (c,), _ = Aggregator(cell, deadline_ns=10 * MS).on_report(msgspec.structs.replace(rep, point_velocity=away), 10**12)
+        assert c.approach_speed == pytest.approx(want, abs=1e-9), (rep.exact, c.approach_speed)
+    # replay --check: the world part recomputed the same, the own pair taken as a bound of the exact one
+    from services.replay.check import _same_report, _self_pair_report
+
+    _same_report("k", cut, exact)
+    _self_pair_report("k", cut, exact)
+    with pytest.raises(Mismatch, match="self pair bound recorded"):
+        _self_pair_report("k", msgspec.structs.replace(cut, self_pair=msgspec.structs.replace(
+            cut.self_pair, distance=exact.self_pair.distance + 1e-3)), exact)
+    # an exact own pair must be recomputed the same
+    with pytest.raises(Mismatch, match="self pair recorded"):
+        _self_pair_report("k", msgspec.structs.replace(exact, self_pair=msgspec.structs.replace(
+            exact.self_pair, distance=exact.self_pair.distance + 1e-3)), exact)
+
+
+def test_an_own_pair_hold_latches_only_on_an_exact_own_pair(two_arm):
+    """Held for its own links at s_d_min: latched when the own pair is exact, whatever the world pair; on an own-pair
+    bound (its search cut) the HOLD ends with the next exact own pair above s_d_min, as a HOLD on any bound does;
+    and a world distance below d_min latches though the own pair beside it is a bound."""
+    p = two_arm.policy
+    s_in = p.self_d_min + min(p.hysteresis, 0.005) / 4  # above s_d_min, inside its hysteresis
+
+    def msg(cycle, d, own, own_exact=True):
+        z = (0.0, 0.0, 0.0)
+        sp = SelfPair(distance=own, link="forearm_link", other="ur5:tool", point=z, other_point=(0.0, own, 0.0), point_velocity=z,
+                      other_velocity=z, exact=own_exact)
+        return msgspec.structs.replace(_closest(two_arm, d, cycle, speed=0.0), self_pair=sp)
+
+    for own_exact, released in ((False, True), (True, False)):
+        dec = Decider(two_arm, start_ns=10**12)
+        dec.on_closest(msg(0, 0.8, 0.2), 10**12 + 3 * MS)
+        (h,) = dec.on_closest(msg(1, 0.8, p.self_d_min - 0.001, own_exact), 10**12 + 13 * MS)
+        assert h.hold and h.reason == "hold" and h.cause == "ur5:tool", h
+        (o,) = dec.on_closest(msg(2, 0.8, s_in), 10**12 + 23 * MS)
+        assert o.hold != released, (own_exact, o)
+    dec = Decider(two_arm, start_ns=10**12)
+    dec.on_closest(msg(0, 0.8, 0.2), 10**12 + 3 * MS)
+    (h,) = dec.on_closest(msg(1, p.d_min - 0.002, 0.1, own_exact=False), 10**12 + 13 * MS)
+    assert h.hold
+    (o,) = dec.on_closest(msg(2, p.d_min + p.hysteresis / 4, 0.1, own_exact=False), 10**12 + 23 * MS)
+    assert o.hold and o.reason == "hold", o  # latched: the world distance was exact
 
 
 def _closest(cell, d, cycle, exact=True, gap=0.0, speed=0.2):

@@ -57,6 +57,11 @@ class QueryResult:
     exact: bool = True
     gap: float = 0.0
 
+    @property
+    def world_exact(self) -> bool:
+        """The distance and every link's minimum exact (the own pair may still be a bound: ``self_pair[1].exact``)."""
+        return all(r.exact for r in self.links.values())
+
     def as_json(self) -> dict:
         out = {
             "distance": self.distance,

@@ -187,7 +187,8 @@ class Decider:
     A latched HOLD is released, to restart_value, when d > d_min + hysteresis and not approaching
     (if policy.auto_resume; else only by resume()). Incomplete, stale or missing input -> HOLD
     ("incomplete" / "stale" / "deadline"), released by the next good input with d > d_min. So is a HOLD
-    begun on a proven lower bound (``exact`` false: the query's budget ran out); an exact d <= d_min latches.
+    begun on a proven lower bound (``exact`` false: the query's budget ran out; for the own pair, its
+    ``self_pair.exact``); an exact d <= d_min latches.
 
     Determinism: no clock, no randomness; robots are kept in cell order and every float comes from the
     same operations on the same inputs, so the same sequence of calls gives bit-identical Overrides.
@@ -336,6 +337,8 @@ class Decider:
         r.d_min = d_min
         zone = "receding" if d < d_max else "clear"
         below = d <= d_min or s_hold
+        # below d_min on an exact distance (the world pair's, or the own pair's): not only on a bound
+        proven = (msg.exact and msg.distance <= self.spec.d_min) or (s_hold and sp.exact)
         wait_for = None
         if self.coordinator is not None:
             if msg.positions:
@@ -353,7 +356,7 @@ class Decider:
         if r.hold_kind is not None:
             r.warning_ratio = None
             if below:
-                if msg.exact:  # a bound below d_min keeps the kind of HOLD standing; an exact distance latches it
+                if proven:  # a bound below d_min keeps the kind of HOLD standing; an exact distance latches it
                     r.hold_kind = "distance"
             else:
                 clear_of_min = d > d_min + self.spec.hysteresis and s_clear
@@ -382,7 +385,7 @@ class Decider:
             # On a proven lower bound (a query cut by its budget) the true distance may be far above d_min: the HOLD
             # ends as one for bad data does, on the next input above d_min, restarting low. Latched on a bound, two
             # robots held a few cm apart, inside each other's hysteresis, would wait for each other for good.
-            if not msg.exact:
+            if not proven:
                 return [self._fault(r, "hold", now_ns)]
             r.hold_kind = "distance"
             r.value = 0.0

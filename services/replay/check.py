@@ -6,11 +6,11 @@ a Closest from its cycle's reports and joints, an Override from its Closest (or 
 tick, or the resume request) at the decider time it carries. Overrides must be bit-identical,
 distances equal to 1e-9 m. The cell comes from the trace itself.
 
-A report whose query ran out of its time budget (``exact`` false) holds proven lower bounds that
-depend on how far the search got in the time it had, which no replay reproduces: it is taken as
-given (the aggregator and decider checks use it as recorded) and checked as a bound, the exact value
-recomputed without a budget being no smaller than each recorded distance (overall, per link and the
-self pair).
+A report whose query ran out of its time budget (``exact`` false; for the own pair, ``self_pair.exact``)
+holds proven lower bounds that depend on how far the search got in the time it had, which no replay
+reproduces: it is taken as given (the aggregator and decider checks use it as recorded) and checked as
+a bound, the exact value recomputed without a budget being no smaller than each recorded distance
+(overall and per link, or the own pair's). An exact own pair is recomputed the same.
 
 The one thing of the decider's past a trace may lack is its start-up: a decider holds each robot it has not heard
 from one deadline after it starts, and a recorder that joined a moment later has not got that HOLD. A robot's first
@@ -147,7 +147,8 @@ def _check_workers(cell, msgs, res: CheckResult) -> None:
             _same_report(topic, rep, got)
         else:
             _bound_report(topic, rep, got)
-            res.bounds += 1
+        _self_pair_report(topic, rep, got)
+        res.bounds += not rep.all_exact
         res.reports += 1
 
 
@@ -187,8 +188,19 @@ def _bound_report(topic: str, want: DistanceReport, got: DistanceReport) -> None
     for ln, v in want.links.items():
         if got.links[ln].distance < v.distance - DIST_TOL:
             raise Mismatch(topic, want.cycle, f"link {ln} bound recorded {v.distance!r} above the exact {got.links[ln].distance!r}")
-    if want.self_pair is not None and got.self_pair is not None and got.self_pair.distance < want.self_pair.distance - DIST_TOL:
-        raise Mismatch(topic, want.cycle, f"self pair bound recorded {want.self_pair.distance!r} above the exact {got.self_pair.distance!r}")
+
+
+def _self_pair_report(topic: str, want: DistanceReport, got: DistanceReport) -> None:
+    """The own pair: an exact one recomputed the same, a bound (its search cut by the budget) at most the exact value."""
+    w, g = want.self_pair, got.self_pair
+    if w is None or not w.exact:
+        # none within the self horizon, or a bound: the exact pair is at or above it (or beyond the horizon)
+        if w is not None and g is not None and g.distance < w.distance - DIST_TOL:
+            raise Mismatch(topic, want.cycle, f"self pair bound recorded {w.distance!r} above the exact {g.distance!r}")
+        return
+    if g is None or abs(g.distance - w.distance) > DIST_TOL or (g.link, g.other) != (w.link, w.other):
+        raise Mismatch(topic, want.cycle, f"self pair recorded {w.link} -> {w.other} at {w.distance!r}, recomputed "
+                                          + ("none" if g is None else f"{g.link} -> {g.other} at {g.distance!r}"))
 
 
 # ----------------------------------------------------------------------------- aggregator

@@ -404,13 +404,13 @@ def trace_figures(path: str) -> dict:
     gw_held = sum(1 for c in cmds if c.override_cycle < 0 and c.reason == "deadline" and first_cmd is not None
                   and first_cmd < c.stamp_ns <= last_rx)
     reports = [m for _, k, _, m in msgs if k.kind == "distance"]
-    inexact = [r for r in reports if not r.exact]
+    inexact = [r for r in reports if not r.all_exact]
     return {
         "p50_ms": pct(lat, 50), "p99_ms": pct(lat, 99), "max_ms": max(lat) if lat else None, "commands": len(lat),
         "held_for_load": held + gw_held, "held_by_decider": held, "held_by_gateway": gw_held,
         "cycles": len({j.cycle for j in joints}), "reports": len(reports),
         "inexact_share": len(inexact) / len(reports) if reports else None,
-        "gap_p99_mm": pct([r.gap * 1e3 for r in inexact], 99),
+        "gap_p99_mm": pct([r.gap * 1e3 for r in reports if not r.exact], 99),  # the world minimum's gap (own pairs say none)
         "compute_p50_ms": pct([r.compute_ns / 1e6 for r in reports], 50), "compute_p99_ms": pct([r.compute_ns / 1e6 for r in reports], 99),
         "command_rtt_p50_ms": pct(rtt, 50), "command_rtt_p99_ms": pct(rtt, 99),
         "hops": hops(msgs),

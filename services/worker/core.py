@@ -248,7 +248,7 @@ class Worker:
             poses=poses,
             self_pair=self._self_pair(used[self.robot], res.self_pair),
             positions=tuple(own.positions),
-            exact=res.exact,
+            exact=res.world_exact,
             gap=res.gap,
             max_speed=speed,
             max_self_speed=self_speed,
@@ -260,7 +260,8 @@ class Worker:
         link, r = found
         _, _, other = r.other.partition(":")
         return SelfPair(distance=r.distance, link=link, other=r.other, point=r.point, other_point=r.other_point,
-                        point_velocity=self._velocity(js, link, r.point), other_velocity=self._velocity(js, other, r.other_point))
+                        point_velocity=self._velocity(js, link, r.point), other_velocity=self._velocity(js, other, r.other_point),
+                        exact=r.exact)
 
     def _velocity(self, js: JointState, link: str, point) -> tuple[float, float, float]:
         """A point fixed to ``link`` of robot ``js.robot``, moving with the velocities of the joints just measured with."""

@@ -93,7 +93,7 @@ def run(args) -> int:
             rep = worker.compute(time.perf_counter_ns)
             svc.out.put(key, rep)
             reports += 1
-            inexact += not rep.exact
+            inexact += not rep.all_exact
             held.append((time.monotonic_ns() - t_in, rep.compute_ns))
             wait = 0.2
         elif worker.ready(None):
