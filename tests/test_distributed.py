@@ -222,8 +222,16 @@ def test_dynamic_obstacle_moving_toward_the_robot(spawn, router, zsession, panel
         away = sweep(-0.4, -0.6, -0.2)
         assert len(toward) > 20 and len(away) > 20
         assert toward[-1].distance < toward[0].distance and away[-1].distance > away[0].distance
-        assert np.median([c.approach_speed for c in toward]) > 0.05
-        assert np.median([c.approach_speed for c in away]) < -0.05
+        # along the separation direction: closing, then receding (the clamp's 0.2 m/s, less its slant to the torch);
+        # a query that ran out of its budget in the world search has no direction and counts the whole relative
+        # speed as closing (a world bound; one cut in the own pairs' search only keeps the world pair's direction)
+        for sweep_, sign in ((toward, 1), (away, -1)):
+            exact = [c.approach_speed for c in sweep_ if c.exact]
+            assert len(exact) > 5 and sign * np.median(exact) > 0.05, (sign, exact)
+            for c in sweep_:
+                if not c.exact:
+                    rel = np.linalg.norm(np.subtract(c.point_velocity, c.other_velocity))
+                    assert c.approach_speed == pytest.approx(rel), c
         assert all(c.other_velocity[1] == pytest.approx(0.2) for c in toward)
     finally:
         w.close()
