@@ -454,3 +454,33 @@ def test_judge_ticks_agrees_with_every_tick_computed_with_a_moving_obstacle():
         # a minimum below its threshold is found exactly; one above it is never understated
         for found, truth, lim in ((r["min_other_distance"], other, t_other), (r["min_self_distance"], own, t_own)):
             assert (found == truth) if truth < lim else (found >= truth), (found, truth, lim, r)
+
+
+@pytest.mark.parametrize("cell_path", [TWO_ARM, PANEL], ids=["two_arm", "panel"])
+def test_the_shipped_cells_allowed_own_pairs_cannot_meet(cell_path):
+    """The own pairs a shipped cell lists as ``allowed`` (never measured) stay beyond self_d_min, where the decider
+    would hold, in random configurations within the URDF's limits, judged by the oracle from the URDF and the cell
+    file alone: leaving them out never hides a HOLD, and a pair that never comes that close needs no slowing
+    before it. (The UR10's base and upper arm come to 11 mm with the arm pointing down into its base plane,
+    inside self_d_max; the xArm's link6 and torch stay 28 mm apart.)"""
+    doc = yaml.safe_load(Path(cell_path).read_text())
+    s_min = float((doc.get("policy") or {}).get("self_d_min", 0.005))
+    o = Oracle(cell_path)
+    rng = np.random.default_rng(2026)
+    checked = 0
+    for rid, r in o.robots.items():
+        if not r.allowed:
+            continue
+        joints = [r.urdf.joint_map[n] for n in r.joint_names]
+        lo = np.array([max(j.limit.lower, -math.pi) if j.limit is not None and j.limit.lower is not None else -math.pi for j in joints])
+        hi = np.array([min(j.limit.upper, math.pi) if j.limit is not None and j.limit.upper is not None else math.pi for j in joints])
+        closest = {}
+        for _ in range(200):
+            o.set_joints({rid: rng.uniform(lo, hi)})
+            for pair in r.allowed:
+                a, b = sorted(pair)
+                d = o.body_distance(f"{rid}:{a}", f"{rid}:{b}")
+                closest[(a, b)] = min(closest.get((a, b), math.inf), d)
+        checked += len(closest)
+        assert all(d > s_min for d in closest.values()), (rid, {p: round(d, 4) for p, d in closest.items() if d <= s_min})
+    assert checked == (11 if cell_path == TWO_ARM else 1)  # every listed pair (ur5 5, ur10 6; xarm7 1)
