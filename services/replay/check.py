@@ -198,7 +198,8 @@ def _self_pair_report(topic: str, want: DistanceReport, got: DistanceReport) -> 
         if w is not None and g is not None and g.distance < w.distance - DIST_TOL:
             raise Mismatch(topic, want.cycle, f"self pair bound recorded {w.distance!r} above the exact {g.distance!r}")
         return
-    if g is None or abs(g.distance - w.distance) > DIST_TOL or (g.link, g.other) != (w.link, w.other):
+    # (in contact several pairs may be at 0: any of them is the closest)
+    if g is None or abs(g.distance - w.distance) > DIST_TOL or (w.distance > DIST_TOL and (g.link, g.other) != (w.link, w.other)):
         raise Mismatch(topic, want.cycle, f"self pair recorded {w.link} -> {w.other} at {w.distance!r}, recomputed "
                                           + ("none" if g is None else f"{g.link} -> {g.other} at {g.distance!r}"))
 
