@@ -615,3 +615,58 @@ def test_recorder_refuses_to_overwrite_and_bad_cell_in_one_line(spawn, tmp_path)
         assert full.p.wait(30) == 1
         lines = full.output().strip().splitlines()
         assert len(lines) == 1 and "No space left" in lines[0], lines
+
+
+def test_samples_lost_on_the_way_are_recovered_and_what_is_beyond_recovery_is_counted(spawn, router, zsession, tmp_path):
+    """The recorder stopped (SIGSTOP) while a cellguard publisher goes on: what piles up beyond the sockets' and Zenoh's
+    buffers is dropped on the way (congestion control DROP). Once it runs again, it fetches the newest
+    RECOVERY_SAMPLES of them from the publisher's cache; the older ones it counts as lost and names. (Without the
+    recovery, here, the trace lacked the stall's last ~420 samples; with it, ~160 older ones.)"""
+    import re
+    import signal
+
+    from conftest import wait_for
+    from protocol.messages import Resume
+    from services.common.zenoh_io import RECOVERY_SAMPLES, Outbox
+
+    path = tmp_path / "t.mcap"
+    rec = spawn(["record", TWO_ARM, "-o", path, "--no-viz", "--connect", router], name="rec", ready=True)
+    key = f"cellguard/{CELL}/test/blob"  # no cellguard key: recorded raw, as it came
+    out = Outbox(zsession)
+    blob = "x" * 60_000  # 60 kB a sample (a message may have 64 KiB)
+    sent = []
+
+    def put(n: int, pause: float) -> None:
+        out.put(key, Resume(cell=CELL, robot="ur5", stamp_ns=n, source=blob))
+        sent.append(n)
+        time.sleep(pause)
+
+    time.sleep(1.0)  # the recorder's subscription known to this session
+    for n in range(20):
+        put(n, 0.01)
+    os.kill(rec.p.pid, signal.SIGSTOP)
+    for n in range(20, 20 + 3 * RECOVERY_SAMPLES):  # 46 MB while it stands: more than the buffers on the way hold
+        put(n, 0.002)
+    os.kill(rec.p.pid, signal.SIGCONT)
+    for n in range(len(sent), len(sent) + 20):
+        put(n, 0.01)
+
+    def recorded() -> list[int]:  # the file as far as it is flushed (every 0.25 s)
+        return sorted(json.loads(m.data)["stamp_ns"] for _, ch, m in read_messages(path) if ch.topic == key)
+
+    # samples come in order, a gap said before what follows it: once the last is in the file, every loss is counted
+    wait_for(lambda: sent[-1] in recorded(), "the last sample in the trace")
+    out.close()
+    assert rec.stop() == 0
+    log = rec.output()
+    got = recorded()
+    assert len(got) == len(set(got)), "a sample written twice"
+    m = re.search(r", (\d+) lost, in ", log)
+    assert m, log[-2000:]
+    lost = int(m.group(1))
+    missing = sorted(set(sent) - set(got))
+    # the stall lost samples for real, the count says how many the trace lacks, and each one lacking was older
+    # than the cache: the newest RECOVERY_SAMPLES were fetched again
+    assert lost > 0 and "lost beyond recovery" in log, log[-2000:]
+    assert len(got) + lost == len(sent), (len(got), lost, len(sent))
+    assert max(missing) < len(sent) - RECOVERY_SAMPLES // 2, (missing[:5], missing[-5:], len(sent))

@@ -15,6 +15,12 @@ from protocol.messages import ENCODING, Message, encode
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
+# Every publisher numbers its samples and keeps the newest (Zenoh's advanced publisher): a subscriber that asks for
+# it (the recorder) sees a gap in the numbers, or asks the cache for what is newer than it has, and gets what it
+# missed from there. Loss on the way (a sample dropped under congestion, while a subscriber stalls) is then
+# recovered in the trace; plain subscribers get the same samples as from a plain publisher.
+RECOVERY_SAMPLES = 256  # per key: about a second at 250 Hz
+
 
 def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("zenoh")
@@ -85,9 +91,12 @@ class Outbox:
         pub = self._pubs.get(key)
         if pub is None:
             import zenoh
+            import zenoh.ext as zext
 
             cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
-            pub = self.session.declare_publisher(key, encoding=self._enc, congestion_control=cc)
+            pub = zext.declare_advanced_publisher(
+                self.session, key, encoding=self._enc, congestion_control=cc, cache=zext.CacheConfig(RECOVERY_SAMPLES),
+                sample_miss_detection=zext.MissDetectionConfig())
             self._pubs[key] = pub
         return pub
 

@@ -7,6 +7,7 @@ import os
 import socket
 import sys
 import time
+from datetime import timedelta
 
 from services.common.zenoh_io import add_zenoh_arguments
 
@@ -14,6 +15,7 @@ QUEUE = 65536  # samples Zenoh may hold for us: ~20 s of every two_arm topic, so
 BATCH = 2000  # samples taken per turn before the loop looks at liveliness and the flush clock
 IDLE_S = 0.002  # sleep when nothing came; the queue holds what arrives meanwhile
 DRAIN_S = 2.0  # at most this long spent writing what is still queued when asked to stop
+RECOVERY_QUERY_S = 0.2  # how often each publisher's cache is asked for what this recorder may have missed
 VIZ_HZ = 50.0  # the derived 3D view's rate: smooth to the eye, a fifth of a 250 Hz loop's work
 
 
@@ -62,6 +64,7 @@ def _kib(s: str) -> int:
 
 def run(args: argparse.Namespace) -> int:
     import zenoh
+    import zenoh.ext as zext
 
     from protocol import keys
     from services.common.cell import CellError, load_cell
@@ -105,7 +108,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: cannot write {out_path}: {exc.strerror or exc}", file=sys.stderr, flush=True)
         return 1
     fifo = zenoh.handlers.FifoChannel
-    sub = svc.hold(svc.session.declare_subscriber(keys.everything(cell.name), fifo(QUEUE)))
+    # Every cellguard publisher numbers its samples and keeps the newest (zenoh_io.RECOVERY_SAMPLES): a sample lost on
+    # the way here is asked for again and written when it comes; one no longer in that cache is counted and named.
+    # Each publisher's cache is also asked every RECOVERY_QUERY_S for what is newer than the last sample in hand, so
+    # a lost last sample is found too. (Recovery on the publishers' heartbeats instead stopped delivering, for good,
+    # a publisher whose loss went beyond its cache, in 5 of 8 runs of the test here: zenoh 1.10.)
+    sub = svc.hold(zext.declare_advanced_subscriber(svc.session, keys.everything(cell.name), fifo(QUEUE),
+                                                    recovery=zext.RecoveryConfig(periodic_queries=timedelta(seconds=RECOVERY_QUERY_S))))
+    lost = {"n": 0}
+
+    def on_miss(miss) -> None:  # on a Zenoh thread: count, and say it (rate-limited) from there
+        lost["n"] += miss.nb
+        svc.log("lost", f"recorder: {miss.nb} sample(s) of publisher {miss.source} lost beyond recovery "
+                        f"({lost['n']} so far): the trace lacks them")
+
+    svc.hold(sub.sample_miss_listener(on_miss))
     live = svc.hold(svc.session.liveliness().declare_subscriber(keys.all_alive(cell.name), fifo(1024), history=True))
     svc.alive(cell.name)
     put = zenoh.SampleKind.PUT
@@ -164,6 +181,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: writing {out_path} failed after {secs:.1f} s ({failure.strerror or failure}); "
               f"it reads back up to the last flush with services.common.trace.read_messages", file=sys.stderr, flush=True)
     else:
-        print(f"recorder: {tw.summary_line()} in {secs:.1f} s -> {out_path}", flush=True)
+        print(f"recorder: {tw.summary_line()}, {lost['n']} lost, in {secs:.1f} s -> {out_path}", flush=True)
     svc.close()  # the file is complete: only the Zenoh teardown is left
     return 1 if failure is not None else 0
