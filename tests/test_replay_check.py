@@ -7,7 +7,7 @@ import pytest
 from mcap.writer import Writer
 
 from conftest import ROOT, TWO_ARM, cellguard, free_port
-from services.common.trace import read_info, read_messages
+from services.common.trace import META_SUMMARY, read_info, read_messages
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +42,9 @@ def test_the_trace_is_self_contained(trace, tmp_path):
 DROP = object()
 
 
-def rewrite(src, dst, change):
-    """Copy a trace record by record, letting ``change(topic, data)`` return replacement bytes, DROP, or None (keep)."""
+def rewrite(src, dst, change, summary=None):
+    """Copy a trace record by record, letting ``change(topic, data)`` return replacement bytes, DROP, or None (keep);
+    ``summary`` updates the recorder's summary metadata."""
     info = read_info(src)
     with open(dst, "wb") as f:
         w = Writer(f)
@@ -52,7 +53,7 @@ def rewrite(src, dst, change):
         for a in info.attachments:
             w.add_attachment(create_time=a.create_time, log_time=a.log_time, name=a.name, media_type=a.media_type, data=a.data)
         for name, md in info.metadata.items():
-            w.add_metadata(name, md)
+            w.add_metadata(name, {**md, **summary} if summary and name == META_SUMMARY else md)
         for schema, ch, m in read_messages(src):
             sid = 0
             if schema is not None:
@@ -89,6 +90,31 @@ def test_a_tampered_override_fails_naming_key_and_cycle(trace, tmp_path):
     assert out.returncode == 1
     assert f"difference on {target['topic']} at cycle {target['cycle']}" in out.stderr, out.stderr
     assert "value" in out.stderr
+
+
+def test_what_the_recorder_lost_is_said_beside_the_result_and_beside_a_difference(trace, tmp_path):
+    assert read_info(trace).metadata[META_SUMMARY]["lost"] == "0"
+    lost = tmp_path / "lost.mcap"
+    rewrite(trace, lost, lambda topic, data: None, summary={"lost": "2"})
+    out = check(lost)
+    assert out.returncode == 0 and "(the recorder lost 2 sample(s) beyond recovery: the trace lacks them)" in out.stdout, out
+    target = {}
+
+    def bump(topic, data):
+        if target or not topic.endswith("/override"):
+            return None
+        d = json.loads(data)
+        if d["hold"] or d["reason"] == "deadline" or d["value"] >= 0.9:
+            return None
+        target.update(topic=topic, cycle=d["cycle"])
+        d["value"] = round(d["value"] + 0.05, 6)
+        return json.dumps(d, separators=(",", ":")).encode()
+
+    bad = tmp_path / "lost-and-tampered.mcap"
+    rewrite(trace, bad, bump, summary={"lost": "1"})
+    out = check(bad)
+    assert out.returncode == 1 and f"difference on {target['topic']} at cycle {target['cycle']}" in out.stderr, out.stderr
+    assert "(the recorder lost 1 sample(s) beyond recovery: the trace lacks them; a difference may be one of them missing)" in out.stderr
 
 
 def test_a_tampered_distance_fails(trace, tmp_path):

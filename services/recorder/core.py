@@ -131,6 +131,7 @@ class TraceWriter:
         self.counts: Counter[str] = Counter()  # messages written per key kind ("unknown" for foreign keys)
         self.raw: Counter[str] = Counter()  # of which written raw, by reason: "unknown" key, "undecodable"
         self.total = 0
+        self.lost = 0  # samples the recorder missed and could not get again (set by its shell; in the summary)
         self.first_ns: int | None = None
         self.last_ns: int | None = None
         self._dirty = False
@@ -292,7 +293,7 @@ class TraceWriter:
         if self._finished:
             return
         self._finished = True
-        summary = {"messages": str(self.total), "stopped_ns": str(now_ns)}
+        summary = {"messages": str(self.total), "stopped_ns": str(now_ns), "lost": str(self.lost)}
         summary.update({f"kind.{k}": str(v) for k, v in sorted(self.counts.items())})
         summary.update({f"raw.{k}": str(v) for k, v in sorted(self.raw.items())})
         self._w.add_metadata(META_SUMMARY, summary)
@@ -302,4 +303,4 @@ class TraceWriter:
     def summary_line(self) -> str:
         kinds = ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items())) or "none"
         raw = f"; raw: {self.raw['unknown']} unknown-key, {self.raw['undecodable']} undecodable" if self.raw else ""
-        return f"{self.total} messages ({kinds}){raw}"
+        return f"{self.total} messages ({kinds}){raw}, {self.lost} lost"

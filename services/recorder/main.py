@@ -115,12 +115,11 @@ def run(args: argparse.Namespace) -> int:
     # a publisher whose loss went beyond its cache, in 5 of 8 runs of the test here: zenoh 1.10.)
     sub = svc.hold(zext.declare_advanced_subscriber(svc.session, keys.everything(cell.name), fifo(QUEUE),
                                                     recovery=zext.RecoveryConfig(periodic_queries=timedelta(seconds=RECOVERY_QUERY_S))))
-    lost = {"n": 0}
 
     def on_miss(miss) -> None:  # on a Zenoh thread: count, and say it (rate-limited) from there
-        lost["n"] += miss.nb
+        tw.lost += miss.nb
         svc.log("lost", f"recorder: {miss.nb} sample(s) of publisher {miss.source} lost beyond recovery "
-                        f"({lost['n']} so far): the trace lacks them")
+                        f"({tw.lost} so far): the trace lacks them")
 
     svc.hold(sub.sample_miss_listener(on_miss))
     live = svc.hold(svc.session.liveliness().declare_subscriber(keys.all_alive(cell.name), fifo(1024), history=True))
@@ -181,6 +180,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: writing {out_path} failed after {secs:.1f} s ({failure.strerror or failure}); "
               f"it reads back up to the last flush with services.common.trace.read_messages", file=sys.stderr, flush=True)
     else:
-        print(f"recorder: {tw.summary_line()}, {lost['n']} lost, in {secs:.1f} s -> {out_path}", flush=True)
+        print(f"recorder: {tw.summary_line()}, in {secs:.1f} s -> {out_path}", flush=True)
     svc.close()  # the file is complete: only the Zenoh teardown is left
     return 1 if failure is not None else 0

@@ -17,6 +17,9 @@ from one deadline after it starts, and a recorder that joined a moment later has
 recorded decision on a Closest that a decider which never held it does not reproduce is made again from the state
 that HOLD leaves; when that reproduces it, the robot is named in the result line as held before the recording began.
 
+A trace whose recorder lost samples beyond recovery (``lost`` in its summary) lacks them: the check says so beside
+its result, and beside a difference, which may be one of them missing.
+
 A record on a message key that does not decode is input to no step and output of none that could be
 compared: the check counts such records and fails on them (Undecodable) after checking the rest.
 """
@@ -31,7 +34,7 @@ import msgspec
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import POLICY_OFF, TYPE_OF_KIND, Closest, DistanceReport, Override, encode, decode
-from services.common.trace import TraceError, read_messages, trace_cell
+from services.common.trace import META_SUMMARY, TraceError, read_info, read_messages, trace_cell
 
 DIST_TOL = 1e-9
 FLOAT_TOL = 1e-9
@@ -53,6 +56,7 @@ class CheckResult:
     undecodable: dict = field(default_factory=lambda: defaultdict(int))  # records on message keys that do not decode, per kind
     first_undecodable: str = ""  # where the first of them is, and why
     held_before_trace: list = field(default_factory=list)  # robots held for the deadline at start-up before the recording began
+    lost: int = 0  # samples the recorder lost beyond recovery, by the trace's summary
 
     def line(self) -> str:
         s = f"replay --check: {self.reports} distance reports, {self.closest} closest, {self.overrides} overrides recomputed and equal"
@@ -63,7 +67,21 @@ class CheckResult:
                   "as the first recorded decision shows)")
         if self.skipped:
             s += " (not checkable, inputs not in the trace: " + ", ".join(f"{n} {k}" for k, n in sorted(self.skipped.items())) + ")"
+        if self.lost:
+            s += f" ({lost_note(self.lost)})"
         return s
+
+
+def lost_note(n: int) -> str:
+    return f"the recorder lost {n} sample(s) beyond recovery: the trace lacks them"
+
+
+def _lost(path: str) -> int:
+    """What the trace's summary says its recorder lost (0 for a trace cut short, or from before it was counted)."""
+    try:
+        return int(read_info(path).metadata.get(META_SUMMARY, {}).get("lost", 0))
+    except (TraceError, ValueError):
+        return 0
 
 
 class Undecodable(TraceError):
@@ -111,9 +129,16 @@ def check(path: str) -> CheckResult:
     cell = trace_cell(path)
     res = CheckResult()
     msgs = _load(path, res)
-    _check_workers(cell, msgs, res)
-    _check_aggregator(cell, msgs, res)
-    _check_decider(cell, msgs, res)
+    try:
+        _check_workers(cell, msgs, res)
+        _check_aggregator(cell, msgs, res)
+        _check_decider(cell, msgs, res)
+    except Mismatch as exc:
+        lost = _lost(path)
+        if lost:
+            raise Mismatch(exc.key, exc.cycle, f"{exc.what} ({lost_note(lost)}; a difference may be one of them missing)") from None
+        raise
+    res.lost = _lost(path)
     if res.undecodable:
         raise Undecodable(res)
     return res
