@@ -70,8 +70,9 @@ def rewrite(src, dst, change, summary=None):
         w.finish()
 
 
-def test_a_tampered_override_fails_naming_key_and_cycle(trace, tmp_path):
-    target = {}
+def faster_once(target: dict):
+    """A ``rewrite`` change: the first warning-zone override made 0.05 faster (a decision that would have let the robot
+    go faster); ``target`` gets its topic and cycle."""
 
     def bump(topic, data):
         if target or not topic.endswith("/override"):
@@ -80,11 +81,16 @@ def test_a_tampered_override_fails_naming_key_and_cycle(trace, tmp_path):
         if d["hold"] or d["reason"] == "deadline" or d["value"] >= 0.9:
             return None
         target.update(topic=topic, cycle=d["cycle"])
-        d["value"] = round(d["value"] + 0.05, 6)  # a decision that would have let the robot go faster
+        d["value"] = round(d["value"] + 0.05, 6)
         return json.dumps(d, separators=(",", ":")).encode()
 
+    return bump
+
+
+def test_a_tampered_override_fails_naming_key_and_cycle(trace, tmp_path):
+    target = {}
     bad = tmp_path / "tampered.mcap"
-    rewrite(trace, bad, bump)
+    rewrite(trace, bad, faster_once(target))
     assert target, "the trace has a warning-zone override to tamper with"
     out = check(bad)
     assert out.returncode == 1
@@ -99,19 +105,8 @@ def test_what_the_recorder_lost_is_said_beside_the_result_and_beside_a_differenc
     out = check(lost)
     assert out.returncode == 0 and "(the recorder lost 2 sample(s) beyond recovery: the trace lacks them)" in out.stdout, out
     target = {}
-
-    def bump(topic, data):
-        if target or not topic.endswith("/override"):
-            return None
-        d = json.loads(data)
-        if d["hold"] or d["reason"] == "deadline" or d["value"] >= 0.9:
-            return None
-        target.update(topic=topic, cycle=d["cycle"])
-        d["value"] = round(d["value"] + 0.05, 6)
-        return json.dumps(d, separators=(",", ":")).encode()
-
     bad = tmp_path / "lost-and-tampered.mcap"
-    rewrite(trace, bad, bump, summary={"lost": "1"})
+    rewrite(trace, bad, faster_once(target), summary={"lost": "1"})
     out = check(bad)
     assert out.returncode == 1 and f"difference on {target['topic']} at cycle {target['cycle']}" in out.stderr, out.stderr
     assert "(the recorder lost 1 sample(s) beyond recovery: the trace lacks them; a difference may be one of them missing)" in out.stderr
