@@ -50,8 +50,11 @@ def test_with_avoidance_no_contact_and_the_programs_finish(cell, policy, tmp_pat
     assert all(0 < v <= 100 * os.cpu_count() for v in cpu.values()) and sum(cpu.values()) <= 105 * os.cpu_count(), cpu
     # judged from outside: every tick of the trace, no gap, proven above d_min - TOL (own links: no contact)
     ticks = truth_ticks(tmp_path / "t.mcap")
-    # (the run and the recorder stop at about the same time: a sample of ten ticks may reach one of them only)
-    assert s["truth"]["gaps"] == 0 and abs(s["truth"]["ticks"] - len(ticks)) <= 10
+    # the trace holds every tick the run judged (the run stops taking them before the simulator stops, and the
+    # recorder after it: the trace may go on a few ticks)
+    tr = s["truth"]
+    assert tr["gaps"] == 0 and tr["last"] - tr["first"] + 1 == tr["ticks"]
+    assert {t for t, _, _ in ticks} >= set(range(tr["first"], tr["last"] + 1)), (tr, ticks[0][0], ticks[-1][0], len(ticks))
     # the trace's ticks hold the whole motion: from before any robot moved to after every program ended
     c = load_cell(cell)
     for r in c.robots:
@@ -101,7 +104,7 @@ def test_summary_shape_and_duration():
     s, err = run(TWO_ARM, "--duration", "2")
     assert set(s) == {"cell", "policy", "avoidance", "cycles", "latency_ms", "truth", "cpu_percent", "robots"}
     assert set(s["latency_ms"]) == {"p50", "p99"}
-    assert set(s["truth"]) == {"ticks", "gaps", "computed", "judged"} and s["truth"]["gaps"] == 0 and s["truth"]["ticks"] > 500
+    assert set(s["truth"]) == {"ticks", "gaps", "computed", "judged", "first", "last"} and s["truth"]["gaps"] == 0 and s["truth"]["ticks"] > 500
     assert s["truth"]["judged"] is True and s["truth"]["computed"] > 0
     for r in s["robots"].values():
         assert set(r) == {"min_true_distance", "min_self_distance", "min_override", "holds", "nuisance_holds", "finished",

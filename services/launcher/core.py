@@ -169,7 +169,9 @@ class RunLog:
             "avoidance": avoidance,
             "cycles": len(self.cycles),
             "latency_ms": {"p50": float(np.percentile(lat, 50)) if len(lat) else None, "p99": float(np.percentile(lat, 99)) if len(lat) else None},
-            "truth": {"ticks": len(self.truth_ticks), "gaps": self.truth_gaps(), "computed": computed},
+            "truth": {"ticks": len(self.truth_ticks), "gaps": self.truth_gaps(), "computed": computed,
+                      "first": self.truth_ticks[0] if self.truth_ticks else None,  # the simulator ticks judged: first..last
+                      "last": self.truth_ticks[-1] if self.truth_ticks else None},
             "cpu_percent": {k: round(v, 1) for k, v in self.cpu_percent.items()},
             "robots": robots,
         }
