@@ -192,10 +192,11 @@ def test_the_deciders_host_gone_the_gateway_holds_by_its_own_deadline(spawn, hos
         gone = time.monotonic()
         held = {}
         for rid in ("ur5", "ur10"):
-            held[rid] = ev.wait(lambda e: e["kind"] == "ControllerCommand" and e["robot"] == rid and e["hold"], since=gone,
-                                what=f"{rid} HOLD from the gateway")
-            # the gateway's own decision (no override of a recent cycle), not a decider's
-            assert held[rid]["reason"] == "deadline" and held[rid]["override_cycle"] == -1, held[rid]
+            # the gateway's own decision (no override of a recent cycle), not a decider's: a decider's HOLD still on
+            # its way when the link went (CI on ae9907e: ur10's override of cycle 31 sent at cycle 34) may come first
+            held[rid] = ev.wait(lambda e: e["kind"] == "ControllerCommand" and e["robot"] == rid and e["hold"]
+                                and e["reason"] == "deadline" and e["override_cycle"] == -1, since=gone,
+                                what=f"{rid} HOLD from the gateway on its own deadline")
             # its deadline: 5 cycles (50 ms) after the last override's joints; the rest is this loaded machine
             assert held[rid]["t"] - gone < 1.0
         assert not ev.of("Override", since=max(h["t"] for h in held.values()) + 0.5)  # nobody decides any more
