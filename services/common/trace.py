@@ -239,12 +239,13 @@ def read_channels(source) -> dict[int, Channel]:
             f.close()
 
 
-def trace_cell(path: str):
-    """The cell a trace was recorded with, rebuilt from its bundle attachment (no original files needed)."""
+def trace_cell(path: str, info: TraceInfo | None = None):
+    """The cell a trace was recorded with, rebuilt from its bundle attachment (no original files needed); ``info``:
+    the trace's read_info when the caller has it already."""
     from services.common.cell import CellError
     from services.common.cellshare import unbundle
 
-    info = read_info(path)
+    info = info or read_info(path)
     for a in info.attachments:
         if a.name == BUNDLE_ATTACHMENT:
             return unbundle(a.data)

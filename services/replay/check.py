@@ -76,11 +76,11 @@ def lost_note(n: int) -> str:
     return f"the recorder lost {n} sample(s) beyond recovery: the trace lacks them"
 
 
-def _lost(path: str) -> int:
+def _lost(info) -> int:
     """What the trace's summary says its recorder lost (0 for a trace cut short, or from before it was counted)."""
     try:
-        return int(read_info(path).metadata.get(META_SUMMARY, {}).get("lost", 0))
-    except (TraceError, ValueError):
+        return int(info.metadata.get(META_SUMMARY, {}).get("lost", 0))
+    except ValueError:
         return 0
 
 
@@ -126,7 +126,8 @@ def _load(path: str, res: CheckResult | None = None):
 def check(path: str) -> CheckResult:
     """Raise Mismatch at the first difference, else Undecodable when records on message keys do not decode;
     return the counts otherwise."""
-    cell = trace_cell(path)
+    info = read_info(path)  # once: the cell and what the recorder lost
+    cell = trace_cell(path, info)
     res = CheckResult()
     msgs = _load(path, res)
     try:
@@ -134,11 +135,11 @@ def check(path: str) -> CheckResult:
         _check_aggregator(cell, msgs, res)
         _check_decider(cell, msgs, res)
     except Mismatch as exc:
-        lost = _lost(path)
+        lost = _lost(info)
         if lost:
             raise Mismatch(exc.key, exc.cycle, f"{exc.what} ({lost_note(lost)}; a difference may be one of them missing)") from None
         raise
-    res.lost = _lost(path)
+    res.lost = _lost(info)
     if res.undecodable:
         raise Undecodable(res)
     return res
